@@ -1,0 +1,242 @@
+"""Policies: linear and RBF-network controllers with optional sine saturation.
+
+Each controller maps a state ``x: (..., D)`` to the applied action ``u: (..., F)``
+(``__call__``) and propagates a Gaussian state ``N(mean, cov)`` to the moments of the action
+(``moment_match``): ``mean_u (..., F)``, ``cov_u (..., F, F)`` and ``cross_cov = Cov[x, u]
+(..., D, F)``. With ``max_action`` set the pre-squash action ``ũ`` is squashed by
+``e sin(ũ)`` (``squash="sin"``, PILCO's gSin) or ``e (9 sin ũ + sin 3ũ) / 8`` (``"sat"``):
+the pre-squash action is first matched to a Gaussian (exact for the linear controller, moment
+matching for the RBF network) and the squashed moments are then exact for that Gaussian.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Callable
+
+import torch
+from torch import Tensor, nn
+
+from ._validation import as_tensor, check_finite, check_gaussian, check_last_dims, check_positive
+from .moments.se import SETerms, pair_weight_matrices, se_ard_kernel, se_moment_match
+from .moments.squash import SquashName, squash, squash_moments
+
+MomentFn = Callable[[Tensor, Tensor], tuple[Tensor, Tensor, Tensor]]
+
+#: Noise variance of PILCO's deterministic-GP (RBF) policy: regularises ``(K + σ² I)⁻¹``.
+RBF_NOISE_VARIANCE = 1e-4
+
+
+class Controller(nn.Module, abc.ABC):
+    """Base class: a pre-squash map ``ũ(x)`` plus optional saturation to ``|u| <= max_action``."""
+
+    def __init__(
+        self,
+        state_dim: int,
+        action_dim: int,
+        max_action: float | Tensor | None = None,
+        squash: SquashName = "sin",
+    ) -> None:
+        super().__init__()
+        if state_dim < 1 or action_dim < 1:
+            raise ValueError(f"state_dim, action_dim: expected >= 1, got {state_dim}, {action_dim}")
+        if squash not in ("sin", "sat"):
+            raise ValueError(f"squash: expected 'sin' or 'sat', got {squash!r}")
+        self.state_dim = int(state_dim)
+        self.action_dim = int(action_dim)
+        self.squash_kind: SquashName = squash
+        if max_action is None:
+            self.register_buffer("max_action", None)
+        else:
+            e = as_tensor(max_action, "max_action")
+            if e.dim() == 0:
+                e = e.expand(action_dim).clone()
+            if e.shape != (action_dim,):
+                raise ValueError(
+                    f"max_action: expected a scalar or shape ({action_dim},), got {tuple(e.shape)}"
+                )
+            check_positive(e, "max_action")
+            self.register_buffer("max_action", e.to(torch.float64))
+
+    @abc.abstractmethod
+    def pre_squash(self, x: Tensor) -> Tensor:
+        """Unsaturated action ``ũ(x): (..., F)`` for ``x: (..., D)`` (unchecked)."""
+
+    @abc.abstractmethod
+    def _pre_squash_moments(self) -> MomentFn:
+        """A function ``(mean, cov) -> (mean_ũ, cov_ũ, Cov[x, ũ])``, parameters prepared once."""
+
+    @abc.abstractmethod
+    def randomize(self, generator: torch.Generator | None = None) -> None:
+        """Draw new parameters as for a fresh restart."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        """Applied action ``u: (..., F)`` for states ``x: (..., D)``."""
+        x = as_tensor(x, "x", dtype=self._dtype())
+        check_last_dims(x, "x", (self.state_dim,), f"(..., {self.state_dim})")
+        check_finite(x, "x")
+        u = self.pre_squash(x)
+        if self.max_action is None:
+            return u
+        return squash(u, self.max_action.to(u), self.squash_kind)
+
+    def moment_matcher(self) -> MomentFn:
+        """Unchecked ``(mean, cov) -> (mean_u, cov_u, Cov[x, u])`` for repeated use in a rollout.
+
+        Parameter-only work (e.g. the RBF network's Cholesky factor) is done once, here.
+        """
+        pre = self._pre_squash_moments()
+        if self.max_action is None:
+            return pre
+        kind = self.squash_kind
+
+        def matched(mean: Tensor, cov: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+            m_u, s_u, c_xu = pre(mean, cov)
+            m_g, s_g, dgain = squash_moments(m_u, s_u, self.max_action.to(m_u), kind)
+            return m_g, s_g, c_xu * dgain[..., None, :]
+
+        return matched
+
+    def moment_match(self, mean: Tensor, cov: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Moments of the applied action for ``x ~ N(mean, cov)``.
+
+        Args:
+            mean: ``(..., D)``; cov: ``(..., D, D)`` positive semi-definite.
+
+        Returns:
+            mean_u ``(..., F)``, cov_u ``(..., F, F)``, cross_cov ``Cov[x, u]: (..., D, F)``.
+        """
+        mean = as_tensor(mean, "mean", dtype=self._dtype())
+        cov = as_tensor(cov, "cov", dtype=self._dtype())
+        check_gaussian(mean, cov, self.state_dim, "mean", "cov")
+        mean, cov = torch.broadcast_tensors(mean[..., None], cov)
+        return self.moment_matcher()(mean[..., 0], cov)
+
+    def _dtype(self) -> torch.dtype:
+        return next(self.parameters()).dtype
+
+
+class LinearController(Controller):
+    """``ũ = W x + b`` with ``W: (F, D)``, ``b: (F,)``; exact Gaussian moments before squashing."""
+
+    def __init__(
+        self,
+        state_dim: int,
+        action_dim: int,
+        max_action: float | Tensor | None = None,
+        squash: SquashName = "sin",
+        *,
+        dtype: torch.dtype = torch.float64,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        super().__init__(state_dim, action_dim, max_action, squash)
+        self.weight = nn.Parameter(torch.zeros(action_dim, state_dim, dtype=dtype))
+        self.bias = nn.Parameter(torch.zeros(action_dim, dtype=dtype))
+        self.randomize(generator)
+
+    def randomize(self, generator: torch.Generator | None = None) -> None:
+        with torch.no_grad():
+            self.weight.copy_(
+                0.1 * torch.randn(self.weight.shape, generator=generator, dtype=self.weight.dtype)
+            )
+            self.bias.zero_()
+
+    def pre_squash(self, x: Tensor) -> Tensor:
+        return x @ self.weight.T + self.bias
+
+    def _pre_squash_moments(self) -> MomentFn:
+        W, b = self.weight, self.bias
+
+        def linear(mean: Tensor, cov: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+            c_xu = cov @ W.T  # (..., D, F)
+            return mean @ W.T + b, W @ c_xu, c_xu
+
+        return linear
+
+
+class RBFController(Controller):
+    """PILCO's RBF network: the posterior mean of a deterministic GP with pseudo-data.
+
+    ``ũ_f(x) = Σ_i β_fi exp(-½ (x - c_i)ᵀ Λ_f⁻¹ (x - c_i))`` with centres ``c: (N, D)``,
+    pseudo-targets ``y: (N, F)``, lengthscales ``ℓ: (F, D)`` and
+    ``β_f = (K_f + σ² I)⁻¹ y_f`` (unit signal variance, ``σ² =`` :data:`RBF_NOISE_VARIANCE`).
+    As in PILCO, the centres are drawn from the initial state distribution ``N(initial_mean,
+    initial_cov)`` and the targets as ``0.1 · N(0, 1)``; lengthscales start at 1. The Gaussian
+    moments of ``ũ`` are those of a GP mean (:func:`~safe_pilco.moments.se.se_moment_match`
+    without the latent-variance term).
+    """
+
+    def __init__(
+        self,
+        state_dim: int,
+        action_dim: int,
+        num_basis: int,
+        max_action: float | Tensor | None = None,
+        squash: SquashName = "sin",
+        *,
+        initial_mean: Tensor | None = None,
+        initial_cov: Tensor | None = None,
+        dtype: torch.dtype = torch.float64,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        super().__init__(state_dim, action_dim, max_action, squash)
+        if num_basis < 1:
+            raise ValueError(f"num_basis: expected >= 1, got {num_basis}")
+        self.num_basis = int(num_basis)
+        mean = torch.zeros(state_dim, dtype=dtype) if initial_mean is None else initial_mean
+        cov = torch.eye(state_dim, dtype=dtype) if initial_cov is None else initial_cov
+        mean = as_tensor(mean, "initial_mean", dtype=dtype)
+        cov = as_tensor(cov, "initial_cov", dtype=dtype)
+        check_gaussian(mean, cov, state_dim, "initial_mean", "initial_cov")
+        if mean.dim() != 1:
+            raise ValueError(
+                f"initial_mean: expected shape ({state_dim},), got {tuple(mean.shape)}"
+            )
+        self.register_buffer("initial_mean", mean.clone())
+        self.register_buffer("initial_cov", cov.clone())
+        self.centres = nn.Parameter(torch.zeros(num_basis, state_dim, dtype=dtype))
+        self.targets = nn.Parameter(torch.zeros(num_basis, action_dim, dtype=dtype))
+        self.log_lengthscales = nn.Parameter(torch.zeros(action_dim, state_dim, dtype=dtype))
+        self.randomize(generator)
+
+    def randomize(self, generator: torch.Generator | None = None) -> None:
+        with torch.no_grad():
+            eigval, eigvec = torch.linalg.eigh(self.initial_cov)
+            root = eigvec * eigval.clamp_min(0.0).sqrt()
+            z = torch.randn(self.centres.shape, generator=generator, dtype=self.centres.dtype)
+            self.centres.copy_(self.initial_mean + z @ root.T)
+            self.targets.copy_(
+                0.1 * torch.randn(self.targets.shape, generator=generator, dtype=self.targets.dtype)
+            )
+            self.log_lengthscales.zero_()
+
+    def _terms(self) -> SETerms:
+        inv_ell = self.log_lengthscales.neg().exp()  # (F, D)
+        log_sf2 = torch.zeros_like(inv_ell[..., 0])
+        K = se_ard_kernel(self.centres, self.centres, inv_ell, log_sf2)
+        eye = torch.eye(self.num_basis, dtype=K.dtype, device=K.device)
+        chol = torch.linalg.cholesky(K + RBF_NOISE_VARIANCE * eye)
+        beta = torch.cholesky_solve(self.targets.T[..., None], chol).squeeze(-1)  # (F, N)
+        return SETerms(
+            inputs=self.centres,
+            inv_lengthscales=inv_ell,
+            log_signal_variance=log_sf2,
+            beta=beta,
+            pair_weights=pair_weight_matrices(beta, None),
+            latent_variance=False,
+        )
+
+    def pre_squash(self, x: Tensor) -> Tensor:
+        terms = self._terms()
+        k = se_ard_kernel(
+            x[..., None, :], self.centres, terms.inv_lengthscales, terms.log_signal_variance
+        )
+        return (k[..., 0, :] * terms.beta).sum(-1)
+
+    def _pre_squash_moments(self) -> MomentFn:
+        terms = self._terms()
+
+        def rbf(mean: Tensor, cov: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+            return se_moment_match(mean, cov, terms)
+
+        return rbf

@@ -1,0 +1,330 @@
+"""Exact moment matching of a GP posterior mean with the SE-ARD kernel (PILCO's ``gp0``).
+
+Setting: D independent GP outputs on shared training inputs ``X: (n, E)``; output ``a`` has the
+kernel ``k_a(x, x') = σ²_a exp(-½ (x - x')ᵀ Λ_a⁻¹ (x - x'))`` with ``Λ_a = diag(ℓ_a²)`` and the
+weight vector ``β_a = (K_a + σ²_{n,a} I)⁻¹ y_a``. For a Gaussian input ``x̃ ~ N(m, S)`` the moments
+of ``f(x̃)`` are available in closed form (Deisenroth 2010, sec. 2.3; Candela et al. 2003):
+
+* mean ``μ_a = Σ_i β_ai q_ai`` with
+  ``q_ai = σ²_a |S Λ_a⁻¹ + I|^{-½} exp(-½ ν_iᵀ (S + Λ_a)⁻¹ ν_i)``, ``ν_i = x_i - m``;
+* input-output covariance ``Cov[x̃, f_a] = S (S + Λ_a)⁻¹ Σ_i β_ai q_ai ν_i`` (never premultiplied
+  by ``S⁻¹``, which may not exist);
+* ``E[f_a f_b] = β_aᵀ Q_ab β_b`` (+ ``σ²_a - tr((K_a + σ²_n I)⁻¹ Q_aa)`` on the diagonal when the
+  latent posterior variance is included) with
+  ``Q_ab,ij = k_a(x_i, m) k_b(x_j, m) |R|^{-½} exp(½ z_ijᵀ R⁻¹ S z_ij)``,
+  ``R = S (Λ_a⁻¹ + Λ_b⁻¹) + I`` and ``z_ij = Λ_a⁻¹ ν_i + Λ_b⁻¹ ν_j``.
+
+Implementation notes (see ``shared/reference/performance.md`` for the measurements behind them):
+
+* ``S + Λ_a`` and ``R`` are handled in scaled, symmetric positive-definite forms
+  ``B_a = Λ_a^{-½} S Λ_a^{-½} + I`` and ``R̃ = P S P + I`` with ``P = diag(Λ_a⁻¹ + Λ_b⁻¹)^{½}``
+  (``|R| = |R̃|``, ``R⁻¹ S = P⁻¹ (I - R̃⁻¹) P⁻¹``), so a singular ``S`` (a linear controller makes
+  the joint state-action covariance singular) is never inverted.
+* Only the ``D(D+1)/2`` pairs ``a <= b`` are computed. The exponent of ``Q_ab`` is
+  ``r_i + s_j + a_iᵀ T b_j`` with ``a_i = Λ_a⁻¹ν_i``, ``b_j = Λ_b⁻¹ν_j``, ``T = R⁻¹S``; it is written
+  as one product ``U Vᵀ`` of ``(n, E + 2)`` factors, and the ``(n, n)`` matrices ``Q_ab`` are never
+  kept: :class:`_ExpBilinearSum` reduces them on the fly, in row blocks, and because its output is
+  a scalar per pair the vector-Jacobian products are accumulated in the same pass.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+#: Upper bound on the bytes of one ``(..., P, rows, n)`` block of ``Q`` in :class:`_ExpBilinearSum`.
+BLOCK_BYTES = 8 * 2**20
+
+
+class _ExpBilinearSum(torch.autograd.Function):
+    """``y_p = Σ_ij H_p,ij exp(U_p,i · V_p,j + s_p,j)`` without storing the ``(n, m)`` matrix.
+
+    Inputs: ``U: (L, P, n, k)``, ``V: (L, P, m, k)``, ``s: (L, P, m)``, ``H: (P, n, m)`` or
+    ``(L, P, n, m)``. Output: ``y: (L, P)``.
+
+    With ``G_p = H_p ∘ exp(U_p V_pᵀ + 1 s_pᵀ)``, the gradients are ``∂y_p/∂U_p = G_p V_p``,
+    ``∂y_p/∂s_p = G_pᵀ 1`` (column sums), ``∂y_p/∂V_p = G_pᵀ U_p`` and ``∂y_p/∂H_p = exp(...)``.
+    Because ``y_p`` is a scalar these are accumulated during the forward pass, block by block
+    (each only when its input requires a gradient), and merely scaled in the backward pass: the
+    exponentials are evaluated once and the ``(n, m)`` matrix is never stored (except when ``H``
+    requires a gradient: the RBF controller, whose ``n`` is small).
+    """
+
+    @staticmethod
+    def forward(ctx, U: Tensor, V: Tensor, s: Tensor, H: Tensor) -> Tensor:  # type: ignore[override]
+        L, P, n, k = U.shape
+        m = V.shape[-2]
+        need_u, need_v, need_s, need_h = ctx.needs_input_grad
+        y = U.new_zeros(L, P)
+        jac_u = U.new_empty(L, P, n, k) if need_u else None
+        jac_v = U.new_zeros(L, P, m, k) if need_v else None
+        col_sum = U.new_zeros(L, P, m)
+        q_full = U.new_empty(L, P, n, m) if need_h else None
+        rows = max(1, min(n, BLOCK_BYTES // max(1, L * P * m * U.element_size())))
+        # Append s as one more column: exponent = [U, 1] · [V, s].
+        Vs = torch.cat([V, s[..., None]], dim=-1)
+        Vst = Vs.transpose(-1, -2)
+        ones = U.new_ones(L, P, n, 1)
+        Us = torch.cat([U, ones], dim=-1)
+        for start in range(0, n, rows):
+            stop = min(n, start + rows)
+            u_blk = Us[:, :, start:stop]
+            q = torch.matmul(u_blk, Vst).exp_()
+            if q_full is not None:
+                q_full[:, :, start:stop] = q
+            g = q.mul_(H[..., start:stop, :])
+            col_sum += g.sum(dim=-2)
+            if jac_u is not None:
+                jac_u[:, :, start:stop] = torch.matmul(g, V)
+            if jac_v is not None:
+                jac_v += torch.matmul(g.transpose(-1, -2), U[:, :, start:stop])
+        y = col_sum.sum(-1)
+        ctx.save_for_backward(jac_u, jac_v, col_sum if need_s else None, q_full)
+        ctx.h_dims = H.dim()
+        return y
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_y: Tensor):  # type: ignore[override]
+        jac_u, jac_v, col_sum, q_full = ctx.saved_tensors
+        scale = grad_y[..., None, None]
+        grad_u = jac_u * scale if jac_u is not None else None
+        grad_v = jac_v * scale if jac_v is not None else None
+        grad_s = col_sum * grad_y[..., None] if col_sum is not None else None
+        grad_h = None
+        if q_full is not None:
+            grad_h = q_full * scale
+            if ctx.h_dims == 3:
+                grad_h = grad_h.sum(0)
+        return grad_u, grad_v, grad_s, grad_h
+
+
+def exp_bilinear_sum(U: Tensor, V: Tensor, s: Tensor, H: Tensor) -> Tensor:
+    """``y[..., p] = Σ_ij H[..., p, i, j] · exp(U[..., p, i, :] · V[..., p, j, :] + s[..., p, j])``.
+
+    Shapes: ``U: (..., P, n, k)``, ``V: (..., P, m, k)``, ``s: (..., P, m)`` (leading dims
+    broadcast), ``H: (P, n, m)`` (shared) or ``(..., P, n, m)``; returns ``(..., P)``. Memory is
+    bounded by :data:`BLOCK_BYTES` per block plus the ``O(P (n + m) k)`` Jacobians.
+    """
+    lead = torch.broadcast_shapes(U.shape[:-3], V.shape[:-3], s.shape[:-2])
+    P, n, k = U.shape[-3:]
+    m = V.shape[-2]
+    U2 = U.expand(*lead, P, n, k).reshape(-1, P, n, k)
+    V2 = V.expand(*lead, P, m, k).reshape(-1, P, m, k)
+    s2 = s.expand(*lead, P, m).reshape(-1, P, m)
+    H2 = H if H.dim() == 3 else H.expand(*lead, P, n, m).reshape(-1, P, n, m)
+    return _ExpBilinearSum.apply(U2, V2, s2, H2).reshape(*lead, P)
+
+
+@dataclass(frozen=True)
+class SETerms:
+    """What the moment matching needs from an SE-ARD GP posterior mean (built once, reused).
+
+    Attributes:
+        inputs: ``(..., n, E)`` training inputs (or RBF centres).
+        inv_lengthscales: ``(..., D, E)`` ``1 / ℓ``.
+        log_signal_variance: ``(..., D)`` ``log σ²_f``.
+        beta: ``(..., D, n)`` ``(K + σ²_n I)⁻¹ y``.
+        pair_weights: ``(..., P, n, n)`` ``H_p = β_a β_bᵀ - δ_ab (K_a + σ²_n I)⁻¹`` for the pairs
+            ``a <= b`` in :func:`pair_indices` order (the ``K⁻¹`` term only when
+            ``latent_variance``).
+        latent_variance: whether the expected posterior variance ``E_x[var f(x)]`` is part of the
+            output covariance (a GP dynamics model: yes; PILCO's deterministic RBF policy: no).
+
+    The per-pair constants that do not depend on the input distribution are derived once, on
+    first use, in :attr:`pairs`.
+    """
+
+    inputs: Tensor
+    inv_lengthscales: Tensor
+    log_signal_variance: Tensor
+    beta: Tensor
+    pair_weights: Tensor
+    latent_variance: bool
+
+    @functools.cached_property
+    def pairs(self) -> _PairConstants:
+        return _PairConstants.build(self)
+
+
+@dataclass(frozen=True)
+class _PairConstants:
+    """Input-independent quantities of the pairs ``a <= b`` (shapes with ``P = D(D+1)/2``)."""
+
+    scale_b: Tensor  # (..., D, E, E) Λ_a^{-½} ⊗ Λ_a^{-½} entries, for B_a = Λ^{-½} S Λ^{-½} + I
+    lam_a: Tensor  # (..., P, E) Λ_a⁻¹ diagonal
+    lam_b: Tensor  # (..., P, E) Λ_b⁻¹ diagonal
+    scale_r: Tensor  # (..., P, E, E) p_i p_j with p = (Λ_a⁻¹ + Λ_b⁻¹)^{½}
+    inv_scale_r: Tensor  # (..., P, E, E) 1 / (p_i p_j)
+    log_sf2_a: Tensor  # (..., P, 1)
+    log_sf2_b: Tensor  # (..., P, 1)
+    sf2_diag: Tensor  # (..., P) σ²_a on diagonal pairs (latent variance), else 0
+    centre: Tensor  # (..., 1, E) reference point x_ref of the inputs
+    v_const: Tensor  # (..., P, n, E + 1) [Λ_b⁻¹ (x_j - x_ref), 1]
+    to_matrix: Tensor  # (D, D) pair index of each output pair
+
+    @staticmethod
+    def build(terms: SETerms) -> _PairConstants:
+        inv_ell = terms.inv_lengthscales
+        D = inv_ell.shape[-2]
+        ia, ib = pair_indices(D, inv_ell.device)
+        inv_lam = inv_ell.square()
+        lam_a, lam_b = inv_lam[..., ia, :], inv_lam[..., ib, :]
+        p_diag = (lam_a + lam_b).sqrt()
+        scale_r = p_diag[..., :, None] * p_diag[..., None, :]
+        log_sf2 = terms.log_signal_variance
+        diag = _diagonal_pair_mask(D, inv_ell.device)
+        sf2_diag = torch.where(diag, log_sf2[..., ia].exp(), 0.0) if terms.latent_variance else None
+        centre = terms.inputs.mean(-2, keepdim=True).detach()
+        shifted = (terms.inputs - centre)[..., None, :, :] * lam_b[..., :, None, :]
+        return _PairConstants(
+            scale_b=inv_ell[..., :, :, None] * inv_ell[..., :, None, :],
+            lam_a=lam_a,
+            lam_b=lam_b,
+            scale_r=scale_r,
+            inv_scale_r=1.0 / scale_r,
+            log_sf2_a=log_sf2[..., ia, None],
+            log_sf2_b=log_sf2[..., ib, None],
+            sf2_diag=torch.zeros_like(p_diag[..., 0]) if sf2_diag is None else sf2_diag,
+            centre=centre,
+            v_const=torch.cat([shifted, torch.ones_like(shifted[..., :1])], dim=-1),
+            to_matrix=pair_to_matrix_index(D, inv_ell.device),
+        )
+
+
+@functools.cache
+def pair_indices(num_outputs: int, device: torch.device | None = None) -> tuple[Tensor, Tensor]:
+    """Row-major indices ``(a, b)`` of the pairs ``a <= b``: two ``(P,)`` tensors, ``P = D(D+1)/2``."""
+    idx = torch.triu_indices(num_outputs, num_outputs, device=device)
+    return idx[0], idx[1]
+
+
+@functools.cache
+def _diagonal_pair_mask(num_outputs: int, device: torch.device | None = None) -> Tensor:
+    ia, ib = pair_indices(num_outputs, device)
+    return ia == ib
+
+
+@functools.cache
+def pair_to_matrix_index(num_outputs: int, device: torch.device | None = None) -> Tensor:
+    """``(D, D)`` index into the pair vector: entry ``[a, b]`` is the pair of ``(min, max)``."""
+    ia, ib = pair_indices(num_outputs, device)
+    lookup = torch.empty(num_outputs, num_outputs, dtype=torch.long, device=device)
+    pairs = torch.arange(ia.numel(), device=device)
+    lookup[ia, ib] = pairs
+    lookup[ib, ia] = pairs
+    return lookup
+
+
+def pair_weight_matrices(beta: Tensor, inv_k: Tensor | None) -> Tensor:
+    """``H_p = β_a β_bᵀ - δ_ab K_a⁻¹`` for the pairs ``a <= b``.
+
+    Shapes: ``beta: (..., D, n)``, ``inv_k: (..., D, n, n)`` or ``None``; returns ``(..., P, n, n)``.
+    """
+    D = beta.shape[-2]
+    ia, ib = pair_indices(D, beta.device)
+    weights = beta[..., ia, :, None] * beta[..., ib, None, :]
+    if inv_k is not None:
+        diagonal = _diagonal_pair_mask(D, beta.device).nonzero().squeeze(-1)
+        weights[..., diagonal, :, :] -= inv_k
+    return weights
+
+
+def se_moment_match(mean: Tensor, cov: Tensor, terms: SETerms) -> tuple[Tensor, Tensor, Tensor]:
+    """Exact moments of ``f(x̃)``, ``x̃ ~ N(mean, cov)``, for an SE-ARD GP posterior mean.
+
+    Inputs are not validated here (see ``MGPR.moment_match`` for the checked entry point).
+
+    Args:
+        mean: ``(..., E)`` input mean ``m``.
+        cov: ``(..., E, E)`` input covariance ``S`` (positive semi-definite; may be singular).
+        terms: the posterior's :class:`SETerms`.
+
+    Returns:
+        mean_f: ``(..., D)`` ``E[f(x̃)]``.
+        cov_f: ``(..., D, D)`` ``Cov[f(x̃)]`` (latent ``f``, no observation noise).
+        cross_cov: ``(..., E, D)`` ``Cov[x̃, f(x̃)]``.
+
+    Steps:
+        1. ``ν = X - m`` and the scaled ``ν̃_a = ν Λ_a^{-½}``; Cholesky of ``B_a``; ``q_a``, ``μ_a``
+           and ``Cov[x̃, f_a]`` by triangular solves.
+        2. For each pair ``a <= b``: Cholesky of ``R̃``, ``T = R⁻¹S``, the factors of the exponent
+           ``r_i + s_j + a_iᵀ T b_j`` and ``y_ab = Σ_ij H_ab,ij Q_ab,ij`` by
+           :func:`exp_bilinear_sum`. With ``w = Λ_b⁻¹ (m - x_ref)``, ``b_j = Λ_b⁻¹(x_j - x_ref) - w``
+           splits into a constant and a shift that is folded into ``r_i``, so the ``(n, n)`` pass
+           only needs the gradient of ``U`` and of ``s`` (column sums), not of ``V``.
+        3. ``Cov[f_a, f_b] = y_ab (+ σ²_a if a = b and latent) - μ_a μ_b``, mirrored to ``(D, D)``.
+    """
+    X = terms.inputs
+    inv_ell = terms.inv_lengthscales
+    c = terms.pairs
+    E = inv_ell.shape[-1]
+    eye = torch.eye(E, dtype=cov.dtype, device=cov.device)
+
+    # Step 1: mean and input-output covariance.
+    nu = X - mean[..., None, :]  # (..., n, E)
+    nu_scaled = nu[..., None, :, :] * inv_ell[..., :, None, :]  # (..., D, n, E)
+    chol_b = torch.linalg.cholesky(cov[..., None, :, :] * c.scale_b + eye)  # (..., D, E, E)
+    w_b = torch.linalg.solve_triangular(chol_b, nu_scaled.transpose(-1, -2), upper=False)
+    log_det_b = 2.0 * chol_b.diagonal(dim1=-2, dim2=-1).log().sum(-1)  # (..., D)
+    q = torch.exp(
+        (terms.log_signal_variance - 0.5 * log_det_b)[..., None] - 0.5 * w_b.square().sum(-2)
+    )
+    beta_q = terms.beta * q  # (..., D, n)
+    mean_f = beta_q.sum(-1)
+    v = torch.linalg.solve_triangular(
+        chol_b.transpose(-1, -2), torch.matmul(w_b, beta_q[..., None]), upper=True
+    )  # (..., D, E, 1) = B⁻¹ ν̃ᵀ (β∘q)
+    cross_cov = torch.matmul(cov, (v.squeeze(-1) * inv_ell).transpose(-1, -2))  # (..., E, D)
+
+    # Step 2: second moments for the pairs a <= b.
+    chol_r = torch.linalg.cholesky(cov[..., None, :, :] * c.scale_r + eye)  # (..., P, E, E)
+    log_det_r = 2.0 * chol_r.diagonal(dim1=-2, dim2=-1).log().sum(-1)  # (..., P)
+    T = (eye - torch.cholesky_inverse(chol_r)) * c.inv_scale_r  # (..., P, E, E) = R⁻¹S
+    nu_sq = nu.square()  # (..., n, E)
+    a_vec = nu[..., None, :, :] * c.lam_a[..., :, None, :]  # (..., P, n, E)
+    b_vec = nu[..., None, :, :] * c.lam_b[..., :, None, :]
+    a_t = torch.matmul(a_vec, T)
+    shift = (mean[..., None, :] - c.centre) * c.lam_b  # (..., P, E) = w
+    r = (
+        c.log_sf2_a
+        - 0.5 * torch.matmul(c.lam_a, nu_sq.transpose(-1, -2))
+        + ((0.5 * a_vec - shift[..., None, :]) * a_t).sum(-1)
+        - 0.5 * log_det_r[..., None]
+    )  # (..., P, n): log k_a(x_i, m) + ½ a_iᵀ T a_i - ½ log|R| - a_iᵀ T w
+    s = (
+        c.log_sf2_b
+        - 0.5 * torch.matmul(c.lam_b, nu_sq.transpose(-1, -2))
+        + 0.5 * (torch.matmul(b_vec, T) * b_vec).sum(-1)
+    )  # (..., P, n): log k_b(x_j, m) + ½ b_jᵀ T b_j
+    U = torch.cat([a_t, r[..., None]], dim=-1)
+    second = exp_bilinear_sum(U, c.v_const, s, terms.pair_weights)  # (..., P)
+
+    # Step 3: covariance.
+    cov_pairs = second + c.sf2_diag
+    cov_f = cov_pairs[..., c.to_matrix] - mean_f[..., :, None] * mean_f[..., None, :]
+    return mean_f, cov_f, cross_cov
+
+
+def se_ard_kernel(
+    x1: Tensor, x2: Tensor, inv_lengthscales: Tensor, log_signal_variance: Tensor
+) -> Tensor:
+    """SE-ARD kernel matrices for D outputs.
+
+    ``k_a(x, x') = σ²_a exp(-½ Σ_e ((x_e - x'_e) / ℓ_ae)²)``.
+
+    Shapes (leading dims broadcast): ``x1: (..., n, E)``, ``x2: (..., m, E)``,
+    ``inv_lengthscales: (..., D, E)`` (``1/ℓ``), ``log_signal_variance: (..., D)``;
+    returns ``(..., D, n, m)``.
+    """
+    a = x1[..., None, :, :] * inv_lengthscales[..., :, None, :]  # (..., D, n, E)
+    b = x2[..., None, :, :] * inv_lengthscales[..., :, None, :]  # (..., D, m, E)
+    sq = (
+        a.square().sum(-1)[..., :, None]
+        + b.square().sum(-1)[..., None, :]
+        - 2.0 * torch.matmul(a, b.transpose(-1, -2))
+    ).clamp_min(0.0)
+    return torch.exp(log_signal_variance[..., :, None, None] - 0.5 * sq)

@@ -1,0 +1,312 @@
+"""PILCO: moment-matched long-term prediction and gradient-based policy search."""
+
+from __future__ import annotations
+
+import copy
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from ._validation import as_tensor, check_gaussian
+from .controllers import Controller, MomentFn
+from .costs import Cost
+from .errors import NumericalError
+from .models.mgpr import MGPR, FitResult
+from .moments.se import SETerms, se_moment_match
+
+logger = logging.getLogger(__name__)
+
+
+def propagate_step(
+    mean: Tensor, cov: Tensor, controller_moments: MomentFn, model_terms: SETerms
+) -> tuple[Tensor, Tensor]:
+    """One step of PILCO's state propagation ``N(m_{t-1}, S_{t-1}) -> N(m_t, S_t)``.
+
+    Args:
+        mean: ``(..., D)``, cov: ``(..., D, D)`` state distribution at ``t - 1``.
+        controller_moments: the controller's prepared :meth:`Controller.moment_matcher`.
+        model_terms: the dynamics GP's :class:`SETerms` (inputs ``[x, u]``, targets ``Δ = x' - x``).
+
+    Returns:
+        mean ``(..., D)`` and cov ``(..., D, D)`` of ``x_t = x_{t-1} + Δ``.
+
+    Steps:
+        1. action moments ``μ_u, Σ_u, C_xu = Cov[x, u]``;
+        2. joint Gaussian ``x̃ = [x, u] ~ N([m, μ_u], [[S, C_xu], [C_xuᵀ, Σ_u]])``;
+        3. GP moment matching gives ``μ_Δ, Σ_Δ`` and ``Cov[x̃, Δ]``, whose state rows are
+           ``Cov[x, Δ]`` (no inverse of the joint covariance, which is singular for a linear
+           controller);
+        4. ``m_t = m + μ_Δ``, ``S_t = S + Σ_Δ + Cov[x, Δ] + Cov[x, Δ]ᵀ`` (symmetrised).
+    """
+    D = mean.shape[-1]
+    m_u, s_u, c_xu = controller_moments(mean, cov)
+    joint_mean = torch.cat([mean, m_u], dim=-1)
+    joint_cov = torch.cat(
+        [torch.cat([cov, c_xu], dim=-1), torch.cat([c_xu.transpose(-1, -2), s_u], dim=-1)], dim=-2
+    )
+    m_d, s_d, c_d = se_moment_match(joint_mean, joint_cov, model_terms)
+    c_xd = c_d[..., :D, :]
+    new_cov = cov + s_d + c_xd + c_xd.transpose(-1, -2)
+    return mean + m_d, 0.5 * (new_cov + new_cov.transpose(-1, -2))
+
+
+@dataclass
+class PolicyResult:
+    """Outcome of :meth:`PILCO.optimize_policy`.
+
+    Attributes:
+        expected_cost: objective of the kept restart (expected cost summed over the horizon,
+            averaged over the initial distributions).
+        restart_costs: final objective of every restart (``inf`` for a failed one).
+        best_restart: index of the kept restart.
+        evaluations: objective/gradient evaluations over all restarts.
+    """
+
+    expected_cost: float
+    restart_costs: list[float]
+    best_restart: int
+    evaluations: int
+    seconds: float
+    messages: list[str] = field(default_factory=list)
+
+    def __str__(self) -> str:
+        costs = ", ".join(f"{c:.4f}" for c in self.restart_costs)
+        return (
+            f"policy search: expected cost {self.expected_cost:.4f} (restart {self.best_restart} "
+            f"of [{costs}]), {self.evaluations} evaluations, {self.seconds:.1f} s"
+        )
+
+
+class PILCO:
+    """PILCO (Deisenroth & Rasmussen 2011) on a learned GP dynamics model.
+
+    The model maps ``x̃ = [x, u]`` (``E = D + F`` inputs) to ``Δ = x_t - x_{t-1}`` (``D``
+    outputs). ``expected_cost`` is ``J = Σ_{t=1..T} γ^{t-1} E[c(x_t)]`` (the initial state is
+    not charged; ``γ = discount``, 1 by default).
+
+    Args:
+        model: the dynamics GP (:class:`~safe_pilco.models.MGPR`).
+        controller: a :class:`~safe_pilco.controllers.Controller` with ``D`` states, ``F`` actions.
+        cost: a :class:`~safe_pilco.costs.Cost` on the ``D``-dim state.
+        horizon: ``T >= 1`` prediction steps.
+        initial_mean: ``(..., D)`` mean(s) of the initial state distribution(s).
+        initial_cov: ``(..., D, D)`` covariance(s); leading dims broadcast with ``initial_mean``.
+        discount: ``γ ∈ (0, 1]``.
+    """
+
+    def __init__(
+        self,
+        model: MGPR,
+        controller: Controller,
+        cost: Cost,
+        horizon: int,
+        initial_mean: Tensor,
+        initial_cov: Tensor,
+        *,
+        discount: float = 1.0,
+    ) -> None:
+        D, F = controller.state_dim, controller.action_dim
+        if model.input_dim != D + F or model.output_dim != D:
+            raise ValueError(
+                f"model: expected inputs [x, u] of size {D} + {F} = {D + F} and {D} outputs "
+                f"(state increments) for controller state_dim={D}, action_dim={F}; got "
+                f"input_dim={model.input_dim}, output_dim={model.output_dim}"
+            )
+        if cost.state_dim != D:
+            raise ValueError(f"cost: expected state_dim {D}, got {cost.state_dim}")
+        if int(horizon) != horizon or horizon < 1:
+            raise ValueError(f"horizon: expected an integer >= 1, got {horizon}")
+        if not (0.0 < discount <= 1.0):
+            raise ValueError(f"discount: expected 0 < discount <= 1, got {discount}")
+        self.model, self.controller, self.cost = model, controller, cost
+        self.horizon = int(horizon)
+        self.discount = float(discount)
+        self.set_initial_state(initial_mean, initial_cov)
+
+    def set_initial_state(self, initial_mean: Tensor, initial_cov: Tensor) -> None:
+        """Set the initial state distribution(s): ``(..., D)`` and ``(..., D, D)``."""
+        D = self.controller.state_dim
+        dtype, device = self.model.X.dtype, self.model.X.device
+        mean = as_tensor(initial_mean, "initial_mean", dtype=dtype, device=device)
+        cov = as_tensor(initial_cov, "initial_cov", dtype=dtype, device=device)
+        check_gaussian(mean, cov, D, "initial_mean", "initial_cov")
+        mean, cov = torch.broadcast_tensors(mean[..., None], cov)
+        self.initial_mean, self.initial_cov = mean[..., 0].clone(), cov.clone()
+
+    # ---------------------------------------------------------------------------- prediction
+    def propagate(self, horizon: int | None = None) -> tuple[Tensor, Tensor]:
+        """Moment-matched state distributions over the horizon.
+
+        Returns:
+            means ``(..., T+1, D)`` and covs ``(..., T+1, D, D)`` for ``t = 0..T`` (index 0 is the
+            initial distribution). Raises :class:`NumericalError` if the prediction is not finite.
+        """
+        steps = self.horizon if horizon is None else int(horizon)
+        controller_moments = self.controller.moment_matcher()
+        model_terms = self.model.posterior_terms()
+        mean, cov = self.initial_mean, self.initial_cov
+        means, covs = [mean], [cov]
+        for t in range(steps):
+            try:
+                mean, cov = propagate_step(mean, cov, controller_moments, model_terms)
+            except torch.linalg.LinAlgError as exc:
+                raise NumericalError(f"PILCO.propagate: step {t + 1} failed: {exc}") from exc
+            means.append(mean)
+            covs.append(cov)
+        means_t, covs_t = torch.stack(means, dim=-2), torch.stack(covs, dim=-3)
+        if not (bool(torch.isfinite(means_t).all()) and bool(torch.isfinite(covs_t).all())):
+            raise NumericalError(
+                "PILCO.propagate: the predicted state distribution became NaN/inf "
+                f"(first bad step {_first_bad_step(means_t, covs_t)})"
+            )
+        return means_t, covs_t
+
+    def expected_cost(
+        self, *, per_step: bool = False, return_variance: bool = False
+    ) -> Tensor | tuple[Tensor, Tensor]:
+        """``J = Σ_{t=1..T} γ^{t-1} E[c(x_t)]`` for each initial distribution: ``(...)``.
+
+        With ``per_step`` the undiscounted ``E[c(x_t)]`` of every step is returned instead,
+        ``(..., T)``. With ``return_variance`` also ``Var[c(x_t)]`` per step ``(..., T)`` (the
+        per-step variances; the cost's values at different steps are correlated, so they are not
+        summed into a variance of ``J``).
+        """
+        means, covs = self.propagate()
+        exp_c, var_c = self.cost.moments(means[..., 1:, :], covs[..., 1:, :, :], return_variance)
+        if per_step:
+            result = exp_c
+        else:
+            weights = self.discount ** torch.arange(
+                self.horizon, dtype=exp_c.dtype, device=exp_c.device
+            )
+            result = (exp_c * weights).sum(-1)
+        return (result, var_c) if return_variance else result
+
+    # ------------------------------------------------------------------------------ learning
+    def optimize_models(self, **fit_kwargs: object) -> FitResult:
+        """Fit the dynamics model's hyperparameters (``MGPR.fit``)."""
+        return self.model.fit(**fit_kwargs)  # type: ignore[arg-type]
+
+    def optimize_policy(
+        self,
+        maxiter: int = 50,
+        restarts: int = 1,
+        *,
+        seed: int | None = None,
+        verbose: bool = False,
+    ) -> PolicyResult:
+        """Minimise the expected cost over the controller's parameters with L-BFGS.
+
+        The gradient flows through the whole propagation (autograd). Restart 0 starts from the
+        current parameters, later restarts from ``controller.randomize()``. The restart with the
+        lowest final objective is kept (a copy of its parameters); a restart whose objective or
+        gradient becomes NaN/inf is rolled back to its last finite parameters and reported, and
+        never returned as a NaN policy. The objective is the expected cost averaged over the
+        initial distributions.
+        """
+        if maxiter < 1 or restarts < 1:
+            raise ValueError(f"maxiter, restarts: expected >= 1, got {maxiter}, {restarts}")
+        start = time.perf_counter()
+        gen = torch.Generator().manual_seed(seed) if seed is not None else None
+        best_state: dict[str, Tensor] | None = None
+        best_cost, best_index = math.inf, -1
+        restart_costs: list[float] = []
+        messages: list[str] = []
+        evaluations = 0
+        for r in range(restarts):
+            if r > 0:
+                self.controller.randomize(gen)
+            final, count, problem = self._lbfgs_restart(maxiter)
+            evaluations += count
+            if problem is not None:
+                messages.append(
+                    f"restart {r}: {problem} (rolled back to the last finite parameters)"
+                )
+            restart_costs.append(final)
+            if verbose:
+                print(f"  policy restart {r}: expected cost {final:.4f}")
+            if final < best_cost:
+                best_cost, best_index = final, r
+                best_state = copy.deepcopy(self.controller.state_dict())
+        if best_state is None:
+            raise NumericalError(
+                "PILCO.optimize_policy: every restart failed: " + "; ".join(messages)
+            )
+        self.controller.load_state_dict(best_state)
+        result = PolicyResult(
+            expected_cost=best_cost,
+            restart_costs=restart_costs,
+            best_restart=best_index,
+            evaluations=evaluations,
+            seconds=time.perf_counter() - start,
+            messages=messages,
+        )
+        logger.info("%s", result)
+        return result
+
+    def _objective_or_none(self) -> Tensor | None:
+        try:
+            value = self.expected_cost().mean()
+        except NumericalError:
+            return None
+        return value if bool(torch.isfinite(value)) else None
+
+    def _lbfgs_restart(self, maxiter: int) -> tuple[float, int, str | None]:
+        """One L-BFGS run from the current parameters.
+
+        Returns the final objective (``inf`` if none was finite), the number of evaluations and
+        the first numerical problem met (``None`` if there was none).
+        """
+        params = [p for p in self.controller.parameters() if p.requires_grad]
+        last_finite = [p.detach().clone() for p in params]
+        optimizer = torch.optim.LBFGS(
+            params,
+            lr=1.0,
+            max_iter=maxiter,
+            line_search_fn="strong_wolfe",
+            tolerance_grad=1e-7,
+            tolerance_change=1e-10,
+            history_size=20,
+        )
+        problems: list[str] = []
+        evaluations = 0
+
+        def closure() -> Tensor:
+            nonlocal evaluations
+            evaluations += 1
+            optimizer.zero_grad()
+            objective = self._objective_or_none()
+            if objective is None:
+                problems.append("the objective became NaN/inf")
+            else:
+                objective.backward()
+                if all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in params):
+                    for keep, p in zip(last_finite, params, strict=True):
+                        keep.copy_(p.detach())
+                    return objective.detach()
+                problems.append("the gradient became NaN/inf")
+            # Make the line search back off: an infinite value with a zero gradient.
+            for p in params:
+                p.grad = torch.zeros_like(p)
+            return torch.tensor(math.inf, dtype=params[0].dtype)
+
+        optimizer.step(closure)
+        with torch.no_grad():
+            final = self._objective_or_none()
+            if final is None:
+                for keep, p in zip(last_finite, params, strict=True):
+                    p.copy_(keep)
+                final = self._objective_or_none()
+        value = float(final) if final is not None else math.inf
+        return value, evaluations, (problems[0] if problems else None)
+
+
+def _first_bad_step(means: Tensor, covs: Tensor) -> int:
+    bad = ~torch.isfinite(means).all(-1) | ~torch.isfinite(covs).all(-1).all(-1)
+    while bad.dim() > 1:
+        bad = bad.any(0)
+    return int(bad.nonzero()[0, 0]) if bool(bad.any()) else -1

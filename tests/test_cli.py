@@ -1,0 +1,44 @@
+"""The ``safe-pilco`` command line."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from safe_pilco.cli import build_parser, main
+
+
+def test_help_lists_the_commands(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--help"])
+    assert exit_info.value.code == 0
+    assert "demo" in capsys.readouterr().out
+
+
+def test_unknown_command_is_an_error() -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        build_parser().parse_args(["no-such-command"])
+    assert exit_info.value.code == 2
+
+
+def test_console_script_runs_as_module() -> None:
+    out = subprocess.run(
+        [sys.executable, "-m", "safe_pilco.cli", "demo", "--help"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert "--iterations" in out.stdout
+
+
+def test_demo_learns_something() -> None:
+    from safe_pilco.demo import run_demo
+
+    episodes = run_demo(seed=0, horizon=15, random_rollouts=2, iterations=1, verbose=False)
+    assert [e.kind for e in episodes] == ["random", "random", "learned"]
+    learned = episodes[-1]
+    assert learned.predicted_cost is not None
+    # The learned controller drives the mass towards the target: it ends nearer than the start.
+    assert abs(learned.final_position - 1.0) < abs(-1.0 - 1.0)
