@@ -5,6 +5,54 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
+from pathlib import Path
+
+DEFAULT_EXPERIMENT = "mountain-car"
+
+
+def _summary(rows: list[dict], out: Path) -> None:
+    learned = [r for r in rows if r["kind"] == "learned"]
+    successes = [r["episode"] for r in learned if int(r["success"])]
+    print(f"results: {out} ({len(rows)} episodes; metrics.csv, data.npz, episodes/, checkpoint/)")
+    if learned:
+        first = f"first success at episode {successes[0]}" if successes else "no success yet"
+        print(
+            f"learned episodes: {len(learned)}, successful: {len(successes)} ({first}); "
+            f"last realised cost {float(learned[-1]['realised_cost']):.2f}"
+        )
+
+
+def _run(args: argparse.Namespace) -> int:
+    from .experiments import load_experiment
+    from .loop import run_experiment
+
+    overrides = list(args.set or [])
+    if args.seed is not None:
+        overrides.append(f"seed={args.seed}")
+    config = load_experiment(args.experiment, overrides)
+    out = Path(args.out) if args.out else Path("runs") / f"{config['name']}-seed{config['seed']}"
+    rows = run_experiment(config, out)
+    _summary(rows, out)
+    return 0
+
+
+def _resume(args: argparse.Namespace) -> int:
+    from .loop import resume_experiment
+
+    rows = resume_experiment(args.run_dir)
+    _summary(rows, Path(args.run_dir))
+    return 0
+
+
+def _list(_args: argparse.Namespace) -> int:
+    from .experiments import BUILTIN, list_experiments
+
+    for name in list_experiments():
+        cfg = BUILTIN[name]
+        print(
+            f"{name:24s} {cfg['env']}  (T = {cfg.get('horizon', 40)}, {cfg.get('iterations', 5)} iterations)"
+        )
+    return 0
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -27,6 +75,26 @@ def build_parser() -> argparse.ArgumentParser:
         prog="safe-pilco", description="PILCO and Safe-PILCO: data-efficient, safe model-based RL."
     )
     sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="run an experiment (a built-in name or a TOML file)")
+    run.add_argument(
+        "experiment", nargs="?", default=DEFAULT_EXPERIMENT, help=f"default: {DEFAULT_EXPERIMENT}"
+    )
+    run.add_argument("--seed", type=int, help="random seed (overrides the configuration)")
+    run.add_argument(
+        "--out", help="run directory (default: runs/NAME-seedSEED); an existing one is resumed"
+    )
+    run.add_argument(
+        "--set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="override a configuration key, e.g. --set policy.maxiter=20",
+    )
+    run.set_defaults(func=_run)
+    resume = sub.add_parser("resume", help="continue an interrupted run")
+    resume.add_argument("run_dir")
+    resume.set_defaults(func=_resume)
+    lst = sub.add_parser("list", help="list the built-in experiments")
+    lst.set_defaults(func=_list)
     demo = sub.add_parser("demo", help="fit a GP model and learn a controller on a toy system")
     demo.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     demo.add_argument("--iterations", type=int, default=3, help="learning iterations (default 3)")
@@ -36,8 +104,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from .experiments import ConfigError
+
     args = build_parser().parse_args(argv)
-    return int(args.func(args))
+    try:
+        return int(args.func(args))
+    except ConfigError as exc:
+        print(f"safe-pilco: configuration error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -3,7 +3,9 @@
 Each controller maps a state ``x: (..., D)`` to the applied action ``u: (..., F)``
 (``__call__``) and propagates a Gaussian state ``N(mean, cov)`` to the moments of the action
 (``moment_match``): ``mean_u (..., F)``, ``cov_u (..., F, F)`` and ``cross_cov = Cov[x, u]
-(..., D, F)``. With ``max_action`` set the pre-squash action ``ũ`` is squashed by
+(..., D, F)``. Inside the propagation the cross-covariance travels as a factor ``C`` with
+``Cov[x, u] = cov @ C`` (:meth:`Controller.moment_matcher`), which lets PILCO chain it through
+state features without inverting any covariance. With ``max_action`` set the pre-squash action ``ũ`` is squashed by
 ``e sin(ũ)`` (``squash="sin"``, PILCO's gSin) or ``e (9 sin ũ + sin 3ũ) / 8`` (``"sat"``):
 the pre-squash action is first matched to a Gaussian (exact for the linear controller, moment
 matching for the RBF network) and the squashed moments are then exact for that Gaussian.
@@ -18,7 +20,7 @@ import torch
 from torch import Tensor, nn
 
 from ._validation import as_tensor, check_finite, check_gaussian, check_last_dims, check_positive
-from .moments.se import SETerms, pair_weight_matrices, se_ard_kernel, se_moment_match
+from .moments.se import SETerms, se_ard_kernel, se_moment_match_factor
 from .moments.squash import SquashName, squash, squash_moments
 
 MomentFn = Callable[[Tensor, Tensor], tuple[Tensor, Tensor, Tensor]]
@@ -64,7 +66,8 @@ class Controller(nn.Module, abc.ABC):
 
     @abc.abstractmethod
     def _pre_squash_moments(self) -> MomentFn:
-        """A function ``(mean, cov) -> (mean_ũ, cov_ũ, Cov[x, ũ])``, parameters prepared once."""
+        """A function ``(mean, cov) -> (mean_ũ, cov_ũ, C)`` with ``Cov[x, ũ] = cov @ C``,
+        parameters prepared once."""
 
     @abc.abstractmethod
     def randomize(self, generator: torch.Generator | None = None) -> None:
@@ -81,7 +84,8 @@ class Controller(nn.Module, abc.ABC):
         return squash(u, self.max_action.to(u), self.squash_kind)
 
     def moment_matcher(self) -> MomentFn:
-        """Unchecked ``(mean, cov) -> (mean_u, cov_u, Cov[x, u])`` for repeated use in a rollout.
+        """Unchecked ``(mean, cov) -> (mean_u (..., F), cov_u (..., F, F), C (..., D, F))`` with
+        ``Cov[x, u] = cov @ C``, for repeated use in a propagation.
 
         Parameter-only work (e.g. the RBF network's Cholesky factor) is done once, here.
         """
@@ -91,9 +95,9 @@ class Controller(nn.Module, abc.ABC):
         kind = self.squash_kind
 
         def matched(mean: Tensor, cov: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-            m_u, s_u, c_xu = pre(mean, cov)
+            m_u, s_u, factor = pre(mean, cov)
             m_g, s_g, dgain = squash_moments(m_u, s_u, self.max_action.to(m_u), kind)
-            return m_g, s_g, c_xu * dgain[..., None, :]
+            return m_g, s_g, factor * dgain[..., None, :]
 
         return matched
 
@@ -110,7 +114,8 @@ class Controller(nn.Module, abc.ABC):
         cov = as_tensor(cov, "cov", dtype=self._dtype())
         check_gaussian(mean, cov, self.state_dim, "mean", "cov")
         mean, cov = torch.broadcast_tensors(mean[..., None], cov)
-        return self.moment_matcher()(mean[..., 0], cov)
+        mean_u, cov_u, factor = self.moment_matcher()(mean[..., 0], cov)
+        return mean_u, cov_u, torch.matmul(cov, factor)
 
     def _dtype(self) -> torch.dtype:
         return next(self.parameters()).dtype
@@ -148,8 +153,7 @@ class LinearController(Controller):
         W, b = self.weight, self.bias
 
         def linear(mean: Tensor, cov: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-            c_xu = cov @ W.T  # (..., D, F)
-            return mean @ W.T + b, W @ c_xu, c_xu
+            return mean @ W.T + b, W @ cov @ W.T, W.T.expand(*mean.shape[:-1], *W.T.shape)
 
         return linear
 
@@ -222,8 +226,7 @@ class RBFController(Controller):
             inv_lengthscales=inv_ell,
             log_signal_variance=log_sf2,
             beta=beta,
-            pair_weights=pair_weight_matrices(beta, None),
-            latent_variance=False,
+            inv_k=None,
         )
 
     def pre_squash(self, x: Tensor) -> Tensor:
@@ -237,6 +240,6 @@ class RBFController(Controller):
         terms = self._terms()
 
         def rbf(mean: Tensor, cov: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-            return se_moment_match(mean, cov, terms)
+            return se_moment_match_factor(mean, cov, terms)
 
         return rbf

@@ -12,6 +12,8 @@ import torch
 from torch import Tensor
 
 from ._validation import as_tensor, check_finite, check_gaussian, check_last_dims
+from .features import StateFeatures
+from .transforms import StateNormalizer
 
 
 def _weights(weights: object, dim: int, name: str = "weights") -> Tensor:
@@ -226,3 +228,49 @@ class CostSum(Cost):
                 e_jk = torch.exp(-0.5 * kappa) * expected_exp_quadratic(mean, cov, t, Wjk)
                 var_c = var_c + self.weights[j] * self.weights[k] * (e_jk - e_means[j] * e_means[k])
         return exp_c, var_c.clamp_min(0.0)
+
+
+class FeatureCost(Cost):
+    """A cost defined on state features ``φ(x)`` (e.g. ``[x, sin θ, cos θ]``), evaluated on ``x``.
+
+    ``E[c(φ(x))]`` uses the exact moments of ``φ`` (:meth:`StateFeatures.moments`); the result is
+    exact when ``cost`` is quadratic-form based and ``φ`` Gaussian-matched, i.e. the same
+    moment-matching approximation PILCO uses for its trigonometric cost features.
+    """
+
+    def __init__(self, cost: Cost, features: StateFeatures) -> None:
+        if cost.state_dim != features.feature_dim:
+            raise ValueError(
+                f"cost: expected state_dim {features.feature_dim} (the features), got {cost.state_dim}"
+            )
+        self.cost, self.features = cost, features
+        self.state_dim = features.state_dim
+
+    def value(self, x: Tensor) -> Tensor:
+        return self.cost.value(self.features.features(x))
+
+    def moments(
+        self, mean: Tensor, cov: Tensor, with_variance: bool
+    ) -> tuple[Tensor, Tensor | None]:
+        m_phi, s_phi, _ = self.features.moments(mean, cov)
+        return self.cost.moments(m_phi, s_phi, with_variance)
+
+
+class NormalizedCost(Cost):
+    """A raw-unit cost evaluated on normalised states ``z`` (exact: the map is affine)."""
+
+    def __init__(self, cost: Cost, normalizer: StateNormalizer) -> None:
+        if cost.state_dim != normalizer.state_dim:
+            raise ValueError(
+                f"cost: expected state_dim {normalizer.state_dim}, got {cost.state_dim}"
+            )
+        self.cost, self.normalizer = cost, normalizer
+        self.state_dim = cost.state_dim
+
+    def value(self, x: Tensor) -> Tensor:
+        return self.cost.value(self.normalizer.to_raw(x))
+
+    def moments(
+        self, mean: Tensor, cov: Tensor, with_variance: bool
+    ) -> tuple[Tensor, Tensor | None]:
+        return self.cost.moments(*self.normalizer.to_raw_gaussian(mean, cov), with_variance)

@@ -15,41 +15,74 @@ from ._validation import as_tensor, check_gaussian
 from .controllers import Controller, MomentFn
 from .costs import Cost
 from .errors import NumericalError
+from .features import StateFeatures, select
 from .models.mgpr import MGPR, FitResult
-from .moments.se import SETerms, se_moment_match
+from .moments.se import SETerms, se_moment_match_factor
 
 logger = logging.getLogger(__name__)
 
 
 def propagate_step(
-    mean: Tensor, cov: Tensor, controller_moments: MomentFn, model_terms: SETerms
+    mean: Tensor,
+    cov: Tensor,
+    controller_moments: MomentFn,
+    model_terms: SETerms,
+    features: StateFeatures | None = None,
 ) -> tuple[Tensor, Tensor]:
     """One step of PILCO's state propagation ``N(m_{t-1}, S_{t-1}) -> N(m_t, S_t)``.
 
     Args:
         mean: ``(..., D)``, cov: ``(..., D, D)`` state distribution at ``t - 1``.
         controller_moments: the controller's prepared :meth:`Controller.moment_matcher`.
-        model_terms: the dynamics GP's :class:`SETerms` (inputs ``[x, u]``, targets ``Δ = x' - x``).
+        model_terms: the dynamics GP's :class:`SETerms` (inputs ``z = [φ_model, u]``, targets
+            ``Δ = x' - x``).
+        features: which features of the state the controller and the GP read (default: the
+            state itself).
 
     Returns:
         mean ``(..., D)`` and cov ``(..., D, D)`` of ``x_t = x_{t-1} + Δ``.
 
     Steps:
-        1. action moments ``μ_u, Σ_u, C_xu = Cov[x, u]``;
-        2. joint Gaussian ``x̃ = [x, u] ~ N([m, μ_u], [[S, C_xu], [C_xuᵀ, Σ_u]])``;
-        3. GP moment matching gives ``μ_Δ, Σ_Δ`` and ``Cov[x̃, Δ]``, whose state rows are
-           ``Cov[x, Δ]`` (no inverse of the joint covariance, which is singular for a linear
-           controller);
+        1. feature moments ``φ = [x, sin θ, cos θ]`` (identity without angles);
+        2. action moments ``μ_u, Σ_u`` and the factor ``C_u`` with ``Cov[φ_pol, u] = Σ_pol C_u``,
+           so ``Cov[φ, u] = Cov[φ, φ_pol] C_u``;
+        3. joint GP input ``z = [φ_model, u]`` and GP moment matching: ``μ_Δ, Σ_Δ`` and ``C_Δ`` with
+           ``Cov[z, Δ] = Σ_z C_Δ``; then ``Cov[x, Δ] = Cov[x, z] C_Δ`` — the exact state rows of
+           ``Cov[z, Δ]`` when the GP reads the state itself (no inverse of the joint covariance,
+           which is singular under a linear controller), PILCO's linear-Gaussian link otherwise;
         4. ``m_t = m + μ_Δ``, ``S_t = S + Σ_Δ + Cov[x, Δ] + Cov[x, Δ]ᵀ`` (symmetrised).
     """
-    D = mean.shape[-1]
-    m_u, s_u, c_xu = controller_moments(mean, cov)
-    joint_mean = torch.cat([mean, m_u], dim=-1)
-    joint_cov = torch.cat(
-        [torch.cat([cov, c_xu], dim=-1), torch.cat([c_xu.transpose(-1, -2), s_u], dim=-1)], dim=-2
-    )
-    m_d, s_d, c_d = se_moment_match(joint_mean, joint_cov, model_terms)
-    c_xd = c_d[..., :D, :]
+    if features is None or features.is_identity:
+        m_u, s_u, c_u = controller_moments(mean, cov)
+        c_xu = torch.matmul(cov, c_u)
+        joint_mean = torch.cat([mean, m_u], dim=-1)
+        joint_cov = torch.cat(
+            [torch.cat([cov, c_xu], dim=-1), torch.cat([c_xu.transpose(-1, -2), s_u], dim=-1)],
+            dim=-2,
+        )
+        m_d, s_d, c_d = se_moment_match_factor(joint_mean, joint_cov, model_terms)
+        c_xd = torch.matmul(joint_cov[..., : mean.shape[-1], :], c_d)
+    else:
+        pol, mod = list(features.policy_dims), list(features.model_dims)  # type: ignore[arg-type]
+        m_phi, s_phi, c_x_phi = features.moments(mean, cov)
+        m_pol, s_pol = select(m_phi, s_phi, pol)
+        m_u, s_u, c_u = controller_moments(m_pol, s_pol)
+        c_phi_u = torch.matmul(s_phi[..., :, pol], c_u)  # Cov[φ, u]
+        m_mod, s_mod = select(m_phi, s_phi, mod)
+        c_mod_u = c_phi_u[..., mod, :]
+        joint_mean = torch.cat([m_mod, m_u], dim=-1)
+        joint_cov = torch.cat(
+            [
+                torch.cat([s_mod, c_mod_u], dim=-1),
+                torch.cat([c_mod_u.transpose(-1, -2), s_u], dim=-1),
+            ],
+            dim=-2,
+        )
+        m_d, s_d, c_d = se_moment_match_factor(joint_mean, joint_cov, model_terms)
+        c_xz = torch.cat(
+            [c_x_phi[..., :, mod], torch.matmul(c_x_phi[..., :, pol], c_u)], dim=-1
+        )  # Cov[x, z]
+        c_xd = torch.matmul(c_xz, c_d)
     new_cov = cov + s_d + c_xd + c_xd.transpose(-1, -2)
     return mean + m_d, 0.5 * (new_cov + new_cov.transpose(-1, -2))
 
@@ -96,6 +129,11 @@ class PILCO:
         initial_mean: ``(..., D)`` mean(s) of the initial state distribution(s).
         initial_cov: ``(..., D, D)`` covariance(s); leading dims broadcast with ``initial_mean``.
         discount: ``γ ∈ (0, 1]``.
+        features: :class:`~safe_pilco.features.StateFeatures` of the ``D``-dim state (angles as
+            sin/cos); default: controller and model read the state itself.
+
+    Without ``features`` the controller has ``D`` inputs and the model ``D + F``; with them,
+    ``len(policy_dims)`` and ``len(model_dims) + F``.
     """
 
     def __init__(
@@ -108,14 +146,25 @@ class PILCO:
         initial_cov: Tensor,
         *,
         discount: float = 1.0,
+        features: StateFeatures | None = None,
     ) -> None:
-        D, F = controller.state_dim, controller.action_dim
-        if model.input_dim != D + F or model.output_dim != D:
+        F = controller.action_dim
+        if features is None:
+            features = StateFeatures.identity(controller.state_dim)
+        D = features.state_dim
+        n_pol, n_mod = len(features.policy_dims), len(features.model_dims)  # type: ignore[arg-type]
+        if controller.state_dim != n_pol:
             raise ValueError(
-                f"model: expected inputs [x, u] of size {D} + {F} = {D + F} and {D} outputs "
-                f"(state increments) for controller state_dim={D}, action_dim={F}; got "
+                f"controller: expected state_dim {n_pol} (the policy features), got "
+                f"{controller.state_dim}"
+            )
+        if model.input_dim != n_mod + F or model.output_dim != D:
+            raise ValueError(
+                f"model: expected inputs [features, u] of size {n_mod} + {F} = {n_mod + F} and {D} "
+                f"outputs (state increments) for a {D}-dim state and action_dim={F}; got "
                 f"input_dim={model.input_dim}, output_dim={model.output_dim}"
             )
+        self.features = features
         if cost.state_dim != D:
             raise ValueError(f"cost: expected state_dim {D}, got {cost.state_dim}")
         if int(horizon) != horizon or horizon < 1:
@@ -129,7 +178,7 @@ class PILCO:
 
     def set_initial_state(self, initial_mean: Tensor, initial_cov: Tensor) -> None:
         """Set the initial state distribution(s): ``(..., D)`` and ``(..., D, D)``."""
-        D = self.controller.state_dim
+        D = self.features.state_dim
         dtype, device = self.model.X.dtype, self.model.X.device
         mean = as_tensor(initial_mean, "initial_mean", dtype=dtype, device=device)
         cov = as_tensor(initial_cov, "initial_cov", dtype=dtype, device=device)
@@ -152,7 +201,9 @@ class PILCO:
         means, covs = [mean], [cov]
         for t in range(steps):
             try:
-                mean, cov = propagate_step(mean, cov, controller_moments, model_terms)
+                mean, cov = propagate_step(
+                    mean, cov, controller_moments, model_terms, self.features
+                )
             except torch.linalg.LinAlgError as exc:
                 raise NumericalError(f"PILCO.propagate: step {t + 1} failed: {exc}") from exc
             means.append(mean)

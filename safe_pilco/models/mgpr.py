@@ -19,7 +19,7 @@ from .._validation import (
 )
 from ..errors import NumericalError
 from ..linalg import jittered_cholesky
-from ..moments.se import SETerms, pair_weight_matrices, se_ard_kernel, se_moment_match
+from ..moments.se import SETerms, se_ard_kernel, se_moment_match
 
 logger = logging.getLogger(__name__)
 
@@ -281,8 +281,7 @@ class MGPR(nn.Module):
                 inv_lengthscales=inv_ell,
                 log_signal_variance=log_sf2,
                 beta=beta,
-                pair_weights=pair_weight_matrices(beta, inv_k),
-                latent_variance=True,
+                inv_k=inv_k,
             )
         self._cache, self._cache_key = (terms, chol), key
         return self._cache

@@ -4,7 +4,6 @@ from .se import (
     SETerms,
     exp_bilinear_sum,
     pair_indices,
-    pair_weight_matrices,
     se_ard_kernel,
     se_moment_match,
 )
@@ -14,7 +13,6 @@ __all__ = [
     "SETerms",
     "exp_bilinear_sum",
     "pair_indices",
-    "pair_weight_matrices",
     "se_ard_kernel",
     "se_moment_match",
     "squash",

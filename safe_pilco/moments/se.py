@@ -40,83 +40,119 @@ BLOCK_BYTES = 8 * 2**20
 
 
 class _ExpBilinearSum(torch.autograd.Function):
-    """``y_p = Σ_ij H_p,ij exp(U_p,i · V_p,j + s_p,j)`` without storing the ``(n, m)`` matrix.
+    """``y_p = Σ_ij (β_a,pi β_b,pj - M_p,ij) exp(U_p,i · V_p,j + s_p,j)``, never storing ``(n, m)``.
 
-    Inputs: ``U: (L, P, n, k)``, ``V: (L, P, m, k)``, ``s: (L, P, m)``, ``H: (P, n, m)`` or
-    ``(L, P, n, m)``. Output: ``y: (L, P)``.
+    Inputs (already flattened to ``L`` leading entries): ``U: (L, P, n, k)``, ``V: (L, P, m, k)``,
+    ``s: (L, P, m)``, ``beta_a: (L, P, n)``, ``beta_b: (L, P, m)`` and ``M: (Pd, n, m)`` or
+    ``(L, Pd, n, m)`` for the first ``Pd`` pairs (``Pd = 0``: no ``M``). Output ``y: (L, P)``.
 
-    With ``G_p = H_p ∘ exp(U_p V_pᵀ + 1 s_pᵀ)``, the gradients are ``∂y_p/∂U_p = G_p V_p``,
-    ``∂y_p/∂s_p = G_pᵀ 1`` (column sums), ``∂y_p/∂V_p = G_pᵀ U_p`` and ``∂y_p/∂H_p = exp(...)``.
-    Because ``y_p`` is a scalar these are accumulated during the forward pass, block by block
-    (each only when its input requires a gradient), and merely scaled in the backward pass: the
-    exponentials are evaluated once and the ``(n, m)`` matrix is never stored (except when ``H``
-    requires a gradient: the RBF controller, whose ``n`` is small).
+    With ``Q = exp(U Vᵀ + 1 sᵀ)`` and ``G = β_a β_bᵀ ∘ Q - M ∘ Q``:
+    ``∂y/∂U = G V``, ``∂y/∂s = Gᵀ 1``, ``∂y/∂V = Gᵀ U``, ``∂y/∂β_a = Q β_b``, ``∂y/∂β_b = Qᵀ β_a``.
+    The rank-one part is applied by scaling ``V`` and ``U`` (no ``(n, m)`` Hadamard product), so
+    only the pairs with an ``M`` (the diagonal pairs of a GP model, ``M = (K + σ²I)⁻¹``) need one.
+    Because ``y_p`` is a scalar, all these are accumulated in the forward pass, block by block of
+    rows (each only when its input requires a gradient), and merely scaled in the backward pass:
+    the exponentials are evaluated once. ``M`` is a constant (no gradient).
     """
 
     @staticmethod
-    def forward(ctx, U: Tensor, V: Tensor, s: Tensor, H: Tensor) -> Tensor:  # type: ignore[override]
+    def forward(ctx, U, V, s, beta_a, beta_b, M):  # type: ignore[override]
         L, P, n, k = U.shape
         m = V.shape[-2]
-        need_u, need_v, need_s, need_h = ctx.needs_input_grad
+        pd = 0 if M is None else M.shape[-3]
+        need_u, need_v, need_s, need_ba, need_bb, _ = ctx.needs_input_grad
         y = U.new_zeros(L, P)
         jac_u = U.new_empty(L, P, n, k) if need_u else None
         jac_v = U.new_zeros(L, P, m, k) if need_v else None
-        col_sum = U.new_zeros(L, P, m)
-        q_full = U.new_empty(L, P, n, m) if need_h else None
+        jac_ba = U.new_empty(L, P, n) if need_ba else None
+        q_t_beta_a = U.new_zeros(L, P, m)  # Qᵀ β_a
+        col_sum_m = U.new_zeros(L, pd, m)  # (M ∘ Q)ᵀ 1
         rows = max(1, min(n, BLOCK_BYTES // max(1, L * P * m * U.element_size())))
-        # Append s as one more column: exponent = [U, 1] · [V, s].
-        Vs = torch.cat([V, s[..., None]], dim=-1)
-        Vst = Vs.transpose(-1, -2)
+        # exponent = [U, 1] · [V, s]; the rank-one weights ride on [β_b V, β_b].
+        Vst = torch.cat([V, s[..., None]], dim=-1).transpose(-1, -2)
         ones = U.new_ones(L, P, n, 1)
         Us = torch.cat([U, ones], dim=-1)
+        Vb = torch.cat([V * beta_b[..., None], beta_b[..., None]], dim=-1)  # (L, P, m, k + 1)
         for start in range(0, n, rows):
             stop = min(n, start + rows)
-            u_blk = Us[:, :, start:stop]
-            q = torch.matmul(u_blk, Vst).exp_()
-            if q_full is not None:
-                q_full[:, :, start:stop] = q
-            g = q.mul_(H[..., start:stop, :])
-            col_sum += g.sum(dim=-2)
+            q = torch.matmul(Us[:, :, start:stop], Vst).exp_()  # (L, P, rows, m)
+            ba = beta_a[:, :, start:stop]
+            t = torch.matmul(q, Vb)  # (L, P, rows, k + 1): [Q β_b V, Q β_b]
+            y += (t[..., k] * ba).sum(-1)
             if jac_u is not None:
-                jac_u[:, :, start:stop] = torch.matmul(g, V)
+                jac_u[:, :, start:stop] = t[..., :k] * ba[..., None]
+            if jac_ba is not None:
+                jac_ba[:, :, start:stop] = t[..., k]
+            u_blk = U[:, :, start:stop]
             if jac_v is not None:
-                jac_v += torch.matmul(g.transpose(-1, -2), U[:, :, start:stop])
-        y = col_sum.sum(-1)
-        ctx.save_for_backward(jac_u, jac_v, col_sum if need_s else None, q_full)
-        ctx.h_dims = H.dim()
+                ua = torch.cat([u_blk * ba[..., None], ba[..., None]], dim=-1)
+                tv = torch.matmul(q.transpose(-1, -2), ua)  # (L, P, m, k + 1)
+                jac_v += tv[..., :k] * beta_b[..., None]
+                q_t_beta_a += tv[..., k]
+            else:
+                q_t_beta_a += torch.matmul(ba[..., None, :], q)[..., 0, :]
+            if pd:
+                g = q[:, :pd].mul_(M[..., start:stop, :])  # M ∘ Q (q's first pairs are reused)
+                col_sum_m += g.sum(-2)
+                if jac_u is not None:
+                    jac_u[:, :pd, start:stop] -= torch.matmul(g, V[:, :pd])
+                if jac_v is not None:
+                    jac_v[:, :pd] -= torch.matmul(g.transpose(-1, -2), u_blk[:, :pd])
+        y[:, :pd] -= col_sum_m.sum(-1)
+        col_sum = q_t_beta_a * beta_b
+        col_sum[:, :pd] -= col_sum_m
+        ctx.save_for_backward(
+            jac_u,
+            jac_v,
+            col_sum if need_s else None,
+            jac_ba,
+            q_t_beta_a if need_bb else None,
+        )
         return y
 
     @staticmethod
     @torch.autograd.function.once_differentiable
-    def backward(ctx, grad_y: Tensor):  # type: ignore[override]
-        jac_u, jac_v, col_sum, q_full = ctx.saved_tensors
-        scale = grad_y[..., None, None]
-        grad_u = jac_u * scale if jac_u is not None else None
-        grad_v = jac_v * scale if jac_v is not None else None
-        grad_s = col_sum * grad_y[..., None] if col_sum is not None else None
-        grad_h = None
-        if q_full is not None:
-            grad_h = q_full * scale
-            if ctx.h_dims == 3:
-                grad_h = grad_h.sum(0)
-        return grad_u, grad_v, grad_s, grad_h
+    def backward(ctx, grad_y):  # type: ignore[override]
+        jac_u, jac_v, col_sum, jac_ba, jac_bb = ctx.saved_tensors
+        g3 = grad_y[..., None, None]
+        g2 = grad_y[..., None]
+        return (
+            None if jac_u is None else jac_u * g3,
+            None if jac_v is None else jac_v * g3,
+            None if col_sum is None else col_sum * g2,
+            None if jac_ba is None else jac_ba * g2,
+            None if jac_bb is None else jac_bb * g2,
+            None,
+        )
 
 
-def exp_bilinear_sum(U: Tensor, V: Tensor, s: Tensor, H: Tensor) -> Tensor:
-    """``y[..., p] = Σ_ij H[..., p, i, j] · exp(U[..., p, i, :] · V[..., p, j, :] + s[..., p, j])``.
+def exp_bilinear_sum(
+    U: Tensor, V: Tensor, s: Tensor, beta_a: Tensor, beta_b: Tensor, M: Tensor | None = None
+) -> Tensor:
+    """``y[..., p] = Σ_ij (β_a[p,i] β_b[p,j] - M[p,i,j]) exp(U[p,i,:] · V[p,j,:] + s[p,j])``.
 
-    Shapes: ``U: (..., P, n, k)``, ``V: (..., P, m, k)``, ``s: (..., P, m)`` (leading dims
-    broadcast), ``H: (P, n, m)`` (shared) or ``(..., P, n, m)``; returns ``(..., P)``. Memory is
-    bounded by :data:`BLOCK_BYTES` per block plus the ``O(P (n + m) k)`` Jacobians.
+    Shapes (leading dims ``...`` broadcast): ``U: (..., P, n, k)``, ``V: (..., P, m, k)``,
+    ``s: (..., P, m)``, ``beta_a: (..., P, n)``, ``beta_b: (..., P, m)``; ``M: (Pd, n, m)`` or
+    ``(..., Pd, n, m)`` applies to the first ``Pd <= P`` pairs (``None``: no such term; ``M`` is
+    treated as a constant). Returns ``(..., P)``. Memory is bounded by :data:`BLOCK_BYTES` per
+    block of rows plus ``O(P (n + m) k)`` for the Jacobians.
     """
-    lead = torch.broadcast_shapes(U.shape[:-3], V.shape[:-3], s.shape[:-2])
+    lead = torch.broadcast_shapes(
+        U.shape[:-3], V.shape[:-3], s.shape[:-2], beta_a.shape[:-2], beta_b.shape[:-2]
+    )
     P, n, k = U.shape[-3:]
     m = V.shape[-2]
+    if M is not None and M.requires_grad:
+        raise ValueError("M: exp_bilinear_sum treats M as a constant; pass M.detach()")
     U2 = U.expand(*lead, P, n, k).reshape(-1, P, n, k)
     V2 = V.expand(*lead, P, m, k).reshape(-1, P, m, k)
     s2 = s.expand(*lead, P, m).reshape(-1, P, m)
-    H2 = H if H.dim() == 3 else H.expand(*lead, P, n, m).reshape(-1, P, n, m)
-    return _ExpBilinearSum.apply(U2, V2, s2, H2).reshape(*lead, P)
+    ba2 = beta_a.expand(*lead, P, n).reshape(-1, P, n)
+    bb2 = beta_b.expand(*lead, P, m).reshape(-1, P, m)
+    M2 = M
+    if M is not None and M.dim() > 3:
+        M2 = M.expand(*lead, *M.shape[-3:]).reshape(-1, *M.shape[-3:])
+    return _ExpBilinearSum.apply(U2, V2, s2, ba2, bb2, M2).reshape(*lead, P)
 
 
 @dataclass(frozen=True)
@@ -128,11 +164,10 @@ class SETerms:
         inv_lengthscales: ``(..., D, E)`` ``1 / ℓ``.
         log_signal_variance: ``(..., D)`` ``log σ²_f``.
         beta: ``(..., D, n)`` ``(K + σ²_n I)⁻¹ y``.
-        pair_weights: ``(..., P, n, n)`` ``H_p = β_a β_bᵀ - δ_ab (K_a + σ²_n I)⁻¹`` for the pairs
-            ``a <= b`` in :func:`pair_indices` order (the ``K⁻¹`` term only when
-            ``latent_variance``).
-        latent_variance: whether the expected posterior variance ``E_x[var f(x)]`` is part of the
-            output covariance (a GP dynamics model: yes; PILCO's deterministic RBF policy: no).
+        inv_k: ``(D, n, n)`` ``(K_a + σ²_n I)⁻¹`` (a constant) when the expected posterior
+            variance ``E_x[var f(x)] = σ²_a - tr((K_a + σ²_n I)⁻¹ Q_aa)`` is part of the output
+            covariance (a GP dynamics model), ``None`` for a deterministic GP mean (PILCO's RBF
+            policy).
 
     The per-pair constants that do not depend on the input distribution are derived once, on
     first use, in :attr:`pairs`.
@@ -142,8 +177,7 @@ class SETerms:
     inv_lengthscales: Tensor
     log_signal_variance: Tensor
     beta: Tensor
-    pair_weights: Tensor
-    latent_variance: bool
+    inv_k: Tensor | None
 
     @functools.cached_property
     def pairs(self) -> _PairConstants:
@@ -162,6 +196,8 @@ class _PairConstants:
     log_sf2_a: Tensor  # (..., P, 1)
     log_sf2_b: Tensor  # (..., P, 1)
     sf2_diag: Tensor  # (..., P) σ²_a on diagonal pairs (latent variance), else 0
+    beta_a: Tensor  # (..., P, n)
+    beta_b: Tensor  # (..., P, n)
     centre: Tensor  # (..., 1, E) reference point x_ref of the inputs
     v_const: Tensor  # (..., P, n, E + 1) [Λ_b⁻¹ (x_j - x_ref), 1]
     to_matrix: Tensor  # (D, D) pair index of each output pair
@@ -177,7 +213,8 @@ class _PairConstants:
         scale_r = p_diag[..., :, None] * p_diag[..., None, :]
         log_sf2 = terms.log_signal_variance
         diag = _diagonal_pair_mask(D, inv_ell.device)
-        sf2_diag = torch.where(diag, log_sf2[..., ia].exp(), 0.0) if terms.latent_variance else None
+        latent = terms.inv_k is not None
+        sf2_diag = torch.where(diag, log_sf2[..., ia].exp(), 0.0) if latent else None
         centre = terms.inputs.mean(-2, keepdim=True).detach()
         shifted = (terms.inputs - centre)[..., None, :, :] * lam_b[..., :, None, :]
         return _PairConstants(
@@ -189,6 +226,8 @@ class _PairConstants:
             log_sf2_a=log_sf2[..., ia, None],
             log_sf2_b=log_sf2[..., ib, None],
             sf2_diag=torch.zeros_like(p_diag[..., 0]) if sf2_diag is None else sf2_diag,
+            beta_a=terms.beta[..., ia, :],
+            beta_b=terms.beta[..., ib, :],
             centre=centre,
             v_const=torch.cat([shifted, torch.ones_like(shifted[..., :1])], dim=-1),
             to_matrix=pair_to_matrix_index(D, inv_ell.device),
@@ -197,9 +236,14 @@ class _PairConstants:
 
 @functools.cache
 def pair_indices(num_outputs: int, device: torch.device | None = None) -> tuple[Tensor, Tensor]:
-    """Row-major indices ``(a, b)`` of the pairs ``a <= b``: two ``(P,)`` tensors, ``P = D(D+1)/2``."""
-    idx = torch.triu_indices(num_outputs, num_outputs, device=device)
-    return idx[0], idx[1]
+    """Indices ``(a, b)`` of the pairs ``a <= b``: two ``(P,)`` tensors, ``P = D(D+1)/2``.
+
+    The ``D`` diagonal pairs ``(a, a)`` come first (so per-pair tensors of the diagonal pairs are
+    a leading slice), then the pairs ``a < b`` in row-major order.
+    """
+    diag = torch.arange(num_outputs, device=device)
+    upper = torch.triu_indices(num_outputs, num_outputs, offset=1, device=device)
+    return torch.cat([diag, upper[0]]), torch.cat([diag, upper[1]])
 
 
 @functools.cache
@@ -219,21 +263,16 @@ def pair_to_matrix_index(num_outputs: int, device: torch.device | None = None) -
     return lookup
 
 
-def pair_weight_matrices(beta: Tensor, inv_k: Tensor | None) -> Tensor:
-    """``H_p = β_a β_bᵀ - δ_ab K_a⁻¹`` for the pairs ``a <= b``.
-
-    Shapes: ``beta: (..., D, n)``, ``inv_k: (..., D, n, n)`` or ``None``; returns ``(..., P, n, n)``.
-    """
-    D = beta.shape[-2]
-    ia, ib = pair_indices(D, beta.device)
-    weights = beta[..., ia, :, None] * beta[..., ib, None, :]
-    if inv_k is not None:
-        diagonal = _diagonal_pair_mask(D, beta.device).nonzero().squeeze(-1)
-        weights[..., diagonal, :, :] -= inv_k
-    return weights
-
-
 def se_moment_match(mean: Tensor, cov: Tensor, terms: SETerms) -> tuple[Tensor, Tensor, Tensor]:
+    """Exact moments of ``f(x̃)``, ``x̃ ~ N(mean, cov)``: mean ``(..., D)``, covariance
+    ``(..., D, D)`` and ``Cov[x̃, f(x̃)]: (..., E, D)``; see :func:`se_moment_match_factor`."""
+    mean_f, cov_f, factor = se_moment_match_factor(mean, cov, terms)
+    return mean_f, cov_f, torch.matmul(cov, factor)
+
+
+def se_moment_match_factor(
+    mean: Tensor, cov: Tensor, terms: SETerms
+) -> tuple[Tensor, Tensor, Tensor]:
     """Exact moments of ``f(x̃)``, ``x̃ ~ N(mean, cov)``, for an SE-ARD GP posterior mean.
 
     Inputs are not validated here (see ``MGPR.moment_match`` for the checked entry point).
@@ -246,13 +285,17 @@ def se_moment_match(mean: Tensor, cov: Tensor, terms: SETerms) -> tuple[Tensor, 
     Returns:
         mean_f: ``(..., D)`` ``E[f(x̃)]``.
         cov_f: ``(..., D, D)`` ``Cov[f(x̃)]`` (latent ``f``, no observation noise).
-        cross_cov: ``(..., E, D)`` ``Cov[x̃, f(x̃)]``.
+        factor: ``(..., E, D)`` the matrix ``C`` with ``Cov[x̃, f(x̃)] = S C`` (here
+            ``C_a = (S + Λ_a)⁻¹ Σ_i β_ai q_ai ν_i``, computed without inverting ``S``). For any
+            ``y`` jointly Gaussian with ``x̃``, ``Cov[y, x̃] C`` is the matching linear-Gaussian
+            ``Cov[y, f(x̃)]`` (exact where ``y`` is part of ``x̃``), which PILCO needs when the
+            GP sees features of the state rather than the state itself.
 
     Steps:
         1. ``ν = X - m`` and the scaled ``ν̃_a = ν Λ_a^{-½}``; Cholesky of ``B_a``; ``q_a``, ``μ_a``
            and ``Cov[x̃, f_a]`` by triangular solves.
         2. For each pair ``a <= b``: Cholesky of ``R̃``, ``T = R⁻¹S``, the factors of the exponent
-           ``r_i + s_j + a_iᵀ T b_j`` and ``y_ab = Σ_ij H_ab,ij Q_ab,ij`` by
+           ``r_i + s_j + a_iᵀ T b_j`` and ``y_ab = β_aᵀ Q_ab β_b - δ_ab tr(K_a⁻¹ Q_aa)`` by
            :func:`exp_bilinear_sum`. With ``w = Λ_b⁻¹ (m - x_ref)``, ``b_j = Λ_b⁻¹(x_j - x_ref) - w``
            splits into a constant and a shift that is folded into ``r_i``, so the ``(n, n)`` pass
            only needs the gradient of ``U`` and of ``s`` (column sums), not of ``V``.
@@ -278,7 +321,7 @@ def se_moment_match(mean: Tensor, cov: Tensor, terms: SETerms) -> tuple[Tensor, 
     v = torch.linalg.solve_triangular(
         chol_b.transpose(-1, -2), torch.matmul(w_b, beta_q[..., None]), upper=True
     )  # (..., D, E, 1) = B⁻¹ ν̃ᵀ (β∘q)
-    cross_cov = torch.matmul(cov, (v.squeeze(-1) * inv_ell).transpose(-1, -2))  # (..., E, D)
+    factor = (v.squeeze(-1) * inv_ell).transpose(-1, -2)  # (..., E, D)
 
     # Step 2: second moments for the pairs a <= b.
     chol_r = torch.linalg.cholesky(cov[..., None, :, :] * c.scale_r + eye)  # (..., P, E, E)
@@ -301,12 +344,12 @@ def se_moment_match(mean: Tensor, cov: Tensor, terms: SETerms) -> tuple[Tensor, 
         + 0.5 * (torch.matmul(b_vec, T) * b_vec).sum(-1)
     )  # (..., P, n): log k_b(x_j, m) + ½ b_jᵀ T b_j
     U = torch.cat([a_t, r[..., None]], dim=-1)
-    second = exp_bilinear_sum(U, c.v_const, s, terms.pair_weights)  # (..., P)
+    second = exp_bilinear_sum(U, c.v_const, s, c.beta_a, c.beta_b, terms.inv_k)  # (..., P)
 
     # Step 3: covariance.
     cov_pairs = second + c.sf2_diag
     cov_f = cov_pairs[..., c.to_matrix] - mean_f[..., :, None] * mean_f[..., None, :]
-    return mean_f, cov_f, cross_cov
+    return mean_f, cov_f, factor
 
 
 def se_ard_kernel(

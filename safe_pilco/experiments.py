@@ -1,0 +1,372 @@
+"""Experiment configurations: built-in defaults, TOML files and validated overrides.
+
+An experiment is a nested dict (TOML tables). :data:`DEFAULTS` holds every key with its default;
+each built-in experiment in :data:`BUILTIN` overrides some of them, and the files in the
+repository's ``experiments/`` folder are the same configurations written out as TOML (a test keeps
+them in sync). ``safe-pilco run NAME`` works without any file; a TOML file, or ``--set key=value``
+overrides, may change any known key. Unknown keys and values of the wrong type are errors that
+name the key.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import tomllib
+from pathlib import Path
+from typing import Any
+
+DEFAULTS: dict[str, Any] = {
+    "name": "custom",
+    "env": "",
+    "env_kwargs": {},
+    "seed": 0,
+    "horizon": 40,
+    "subs": 1,
+    "random_rollouts": 1,
+    "iterations": 5,
+    "normalize": False,
+    "angle_dims": [],
+    "initial_state": {"mean": [], "std": []},
+    "controller": {"type": "rbf", "num_basis": 10, "max_action": [], "squash": "sin"},
+    "cost": {
+        "type": "saturating",
+        "on": "state",
+        "target": [],
+        "weights": [],
+    },
+    "model": {
+        "restarts": 2,
+        "maxiter": 100,
+        "noise_floor": 1e-6,
+        "max_data": 0,
+    },
+    "policy": {"maxiter": 50, "restarts": 1, "initial_restarts": 2},
+    "success": {"type": "terminated", "steps": 10, "threshold": 0.2},
+    "threads": 2,
+}
+
+BUILTIN: dict[str, dict[str, Any]] = {
+    "mountain-car": {
+        "name": "mountain-car",
+        "env": "SafePilco/MountainCarFixedStart-v0",
+        "horizon": 25,
+        "subs": 5,
+        "random_rollouts": 5,
+        "iterations": 5,
+        "normalize": True,
+        "initial_state": {"mean": [-0.5, 0.0], "std": [0.05, 0.005]},
+        "controller": {"type": "rbf", "num_basis": 25, "max_action": [1.0]},
+        "cost": {"target": [0.5, 0.0], "weights": [8.0, 0.0]},
+        "policy": {"maxiter": 40, "restarts": 1, "initial_restarts": 2},
+        "success": {"type": "terminated"},
+    },
+    "pendulum-swingup": {
+        "name": "pendulum-swingup",
+        "env": "SafePilco/PendulumSwingUp-v0",
+        "horizon": 40,
+        "random_rollouts": 2,
+        "iterations": 10,
+        "angle_dims": [1],
+        "initial_state": {"mean": [0.0, 0.0], "std": [0.1, 0.1]},
+        "controller": {"type": "rbf", "num_basis": 20, "max_action": [2.5]},
+        # features [θ̇, θ, sin θ, cos θ]; tip distance² = l²(sin²θ + (cos θ + 1)²), l = 1 m,
+        # width 0.5 m (PILCO's pendulum scenario).
+        "cost": {
+            "on": "features",
+            "target": [0.0, 0.0, 0.0, -1.0],
+            "weights": [0.0, 0.0, 4.0, 4.0],
+        },
+        "success": {"type": "final_cost", "steps": 10, "threshold": 0.2},
+    },
+    "cartpole-swingup": {
+        "name": "cartpole-swingup",
+        "env": "SafePilco/CartPoleSwingUp-v0",
+        "horizon": 40,
+        "random_rollouts": 1,
+        "iterations": 15,
+        "angle_dims": [3],
+        "initial_state": {"mean": [0.0, 0.0, 0.0, 0.0], "std": [0.1, 0.1, 0.1, 0.1]},
+        "controller": {"type": "rbf", "num_basis": 50, "max_action": [10.0], "squash": "sat"},
+        # features [x, ẋ, θ̇, θ, sin θ, cos θ]; tip distance² = (x + l sin θ)² + l²(cos θ + 1)²
+        # with l = 0.5 m, width σ_c = 0.25 m: W = Cᵀ C / σ_c² on (x, sin θ, cos θ).
+        "cost": {
+            "on": "features",
+            "target": [0.0, 0.0, 0.0, 0.0, 0.0, -1.0],
+            "weights": [
+                [16.0, 0.0, 0.0, 0.0, 8.0, 0.0],
+                [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+                [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+                [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+                [8.0, 0.0, 0.0, 0.0, 4.0, 0.0],
+                [0.0, 0.0, 0.0, 0.0, 0.0, 4.0],
+            ],
+        },
+        "success": {"type": "final_cost", "steps": 10, "threshold": 0.2},
+    },
+    "cart-double-pendulum": {
+        "name": "cart-double-pendulum",
+        "env": "SafePilco/CartDoublePendulum-v0",
+        "horizon": 100,
+        "random_rollouts": 1,
+        "iterations": 20,
+        "angle_dims": [4, 5],
+        "initial_state": {"mean": [0.0] * 6, "std": [0.1] * 6},
+        "controller": {"type": "rbf", "num_basis": 200, "max_action": [20.0], "squash": "sat"},
+        # features [x, ẋ, θ̇1, θ̇2, θ1, θ2, sin θ1, sin θ2, cos θ1, cos θ2]; tip distance² with
+        # l1 = l2 = 0.6 m: (x + l1 sin θ1 + l2 sin θ2)² + (l1 cos θ1 + l2 cos θ2 + l1 + l2)²,
+        # width 0.5 m (W = Cᵀ C / σ_c²).
+        "cost": {
+            "on": "features",
+            "target": [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0, -1.0],
+            "weights": [
+                [4.0, 0, 0, 0, 0, 0, 2.4, 2.4, 0, 0],
+                [0, 0, 0, 0, 0, 0, 0, 0, 0, 0],
+                [0, 0, 0, 0, 0, 0, 0, 0, 0, 0],
+                [0, 0, 0, 0, 0, 0, 0, 0, 0, 0],
+                [0, 0, 0, 0, 0, 0, 0, 0, 0, 0],
+                [0, 0, 0, 0, 0, 0, 0, 0, 0, 0],
+                [2.4, 0, 0, 0, 0, 0, 1.44, 1.44, 0, 0],
+                [2.4, 0, 0, 0, 0, 0, 1.44, 1.44, 0, 0],
+                [0, 0, 0, 0, 0, 0, 0, 0, 1.44, 1.44],
+                [0, 0, 0, 0, 0, 0, 0, 0, 1.44, 1.44],
+            ],
+        },
+        "model": {"max_data": 1500},
+        "success": {"type": "final_cost", "steps": 20, "threshold": 0.2},
+    },
+    "unicycle": {
+        "name": "unicycle",
+        "env": "SafePilco/Unicycle-v0",
+        "horizon": 67,
+        "random_rollouts": 2,
+        "iterations": 15,
+        "controller": {"type": "linear", "max_action": [10.0, 50.0], "squash": "sat"},
+        "success": {"type": "no_termination"},
+    },
+}
+
+
+class ConfigError(ValueError):
+    """An experiment configuration is invalid; the message names the key."""
+
+
+def list_experiments() -> list[str]:
+    return sorted(BUILTIN)
+
+
+def _merge(base: dict[str, Any], update: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out = copy.deepcopy(base)
+    for key, value in update.items():
+        path = f"{prefix}{key}"
+        if key not in base:
+            raise ConfigError(
+                f"{path}: unknown configuration key (known: {', '.join(sorted(base))})"
+            )
+        if isinstance(base[key], dict) and key != "env_kwargs":
+            if not isinstance(value, dict):
+                raise ConfigError(f"{path}: expected a table, got {value!r}")
+            out[key] = _merge(base[key], value, prefix=f"{path}.")
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def _parse_value(text: str) -> Any:
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def apply_overrides(config: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+    """Apply ``key.sub=value`` overrides (values in TOML syntax; bare words are strings)."""
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected key=value")
+        key, text = item.split("=", 1)
+        parts = key.strip().split(".")
+        update: dict[str, Any] = {}
+        node = update
+        for p in parts[:-1]:
+            node[p] = {}
+            node = node[p]
+        node[parts[-1]] = _parse_value(text.strip())
+        config = (
+            _merge(config, update)
+            if parts[0] != "env_kwargs"
+            else _merge_env_kwargs(config, parts, node[parts[-1]])
+        )
+    return config
+
+
+def _merge_env_kwargs(config: dict[str, Any], parts: list[str], value: Any) -> dict[str, Any]:
+    out = copy.deepcopy(config)
+    if len(parts) != 2:
+        raise ConfigError(f"{'.'.join(parts)}: expected env_kwargs.NAME=value")
+    out["env_kwargs"][parts[1]] = value
+    return out
+
+
+def load_experiment(name_or_path: str, overrides: list[str] | None = None) -> dict[str, Any]:
+    """A validated configuration from a built-in name or a TOML file, with overrides applied."""
+    path = Path(name_or_path)
+    if name_or_path in BUILTIN:
+        config = _merge(DEFAULTS, BUILTIN[name_or_path])
+    elif path.suffix == ".toml" and path.is_file():
+        try:
+            data = tomllib.loads(path.read_text())
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+        config = _merge(DEFAULTS, data)
+    else:
+        raise ConfigError(
+            f"experiment {name_or_path!r}: not a built-in experiment ({', '.join(list_experiments())}) "
+            "nor an existing .toml file"
+        )
+    config = apply_overrides(config, overrides or [])
+    validate(config)
+    return config
+
+
+def _check(cond: bool, key: str, message: str) -> None:
+    if not cond:
+        raise ConfigError(f"{key}: {message}")
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _numbers(v: Any) -> bool:
+    return isinstance(v, list) and all(
+        isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) for x in v
+    )
+
+
+def validate(config: dict[str, Any]) -> None:
+    """Check types and ranges; raises :class:`ConfigError` naming the key."""
+    _check(
+        isinstance(config["env"], str) and bool(config["env"]), "env", "expected an environment id"
+    )
+    _check(
+        isinstance(config["name"], str) and bool(config["name"]),
+        "name",
+        "expected a non-empty string",
+    )
+    for key in ("seed", "horizon", "subs", "random_rollouts", "iterations", "threads"):
+        _check(_is_int(config[key]), key, f"expected an integer, got {config[key]!r}")
+    _check(config["seed"] >= 0, "seed", "expected >= 0")
+    _check(config["horizon"] >= 1, "horizon", "expected >= 1")
+    _check(config["subs"] >= 1, "subs", "expected >= 1")
+    _check(config["random_rollouts"] >= 1, "random_rollouts", "expected >= 1")
+    _check(config["iterations"] >= 0, "iterations", "expected >= 0")
+    _check(config["threads"] >= 1, "threads", "expected >= 1")
+    _check(isinstance(config["normalize"], bool), "normalize", "expected true or false")
+    _check(
+        isinstance(config["angle_dims"], list)
+        and all(_is_int(a) and a >= 0 for a in config["angle_dims"]),
+        "angle_dims",
+        "expected a list of state indices",
+    )
+    _check(isinstance(config["env_kwargs"], dict), "env_kwargs", "expected a table")
+    init = config["initial_state"]
+    _check(_numbers(init["mean"]), "initial_state.mean", "expected a list of numbers")
+    _check(
+        _numbers(init["std"])
+        and len(init["std"]) == len(init["mean"])
+        and all(s >= 0 for s in init["std"]),
+        "initial_state.std",
+        "expected a list of non-negative numbers as long as initial_state.mean",
+    )
+    ctrl = config["controller"]
+    _check(
+        ctrl["type"] in ("rbf", "linear"),
+        "controller.type",
+        f"expected 'rbf' or 'linear', got {ctrl['type']!r}",
+    )
+    _check(
+        _is_int(ctrl["num_basis"]) and ctrl["num_basis"] >= 1,
+        "controller.num_basis",
+        "expected an integer >= 1",
+    )
+    _check(
+        ctrl["squash"] in ("sin", "sat"),
+        "controller.squash",
+        f"expected 'sin' or 'sat', got {ctrl['squash']!r}",
+    )
+    _check(
+        _numbers(ctrl["max_action"]) and all(a > 0 for a in ctrl["max_action"]),
+        "controller.max_action",
+        "expected a list of positive numbers (empty: the environment's action bounds)",
+    )
+    cost = config["cost"]
+    _check(
+        cost["type"] in ("saturating", "quadratic"),
+        "cost.type",
+        f"expected 'saturating' or 'quadratic', got {cost['type']!r}",
+    )
+    _check(
+        cost["on"] in ("state", "features"),
+        "cost.on",
+        f"expected 'state' or 'features', got {cost['on']!r}",
+    )
+    _check(_numbers(cost["target"]), "cost.target", "expected a list of numbers")
+    w = cost["weights"]
+    _check(
+        _numbers(w) or (isinstance(w, list) and all(_numbers(row) for row in w)),
+        "cost.weights",
+        "expected a list of numbers (diagonal) or a list of rows",
+    )
+    model = config["model"]
+    _check(
+        _is_int(model["restarts"]) and model["restarts"] >= 1,
+        "model.restarts",
+        "expected an integer >= 1",
+    )
+    _check(
+        _is_int(model["maxiter"]) and model["maxiter"] >= 1,
+        "model.maxiter",
+        "expected an integer >= 1",
+    )
+    _check(
+        isinstance(model["noise_floor"], int | float) and model["noise_floor"] >= 0,
+        "model.noise_floor",
+        "expected a number >= 0",
+    )
+    _check(
+        _is_int(model["max_data"]) and model["max_data"] >= 0,
+        "model.max_data",
+        "expected an integer >= 0 (0: no limit)",
+    )
+    pol = config["policy"]
+    for key in ("maxiter", "restarts", "initial_restarts"):
+        _check(_is_int(pol[key]) and pol[key] >= 1, f"policy.{key}", "expected an integer >= 1")
+    succ = config["success"]
+    _check(
+        succ["type"] in ("terminated", "final_cost", "no_termination"),
+        "success.type",
+        f"expected 'terminated', 'final_cost' or 'no_termination', got {succ['type']!r}",
+    )
+
+
+def to_toml(config: dict[str, Any]) -> str:
+    """Write a configuration as TOML (scalars, lists and one level of nested tables)."""
+
+    def value(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, int | float):
+            return repr(v)
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, list):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        raise TypeError(f"cannot write {v!r} as TOML")
+
+    lines = [f"{k} = {value(v)}" for k, v in config.items() if not isinstance(v, dict)]
+    for k, v in config.items():
+        if isinstance(v, dict):
+            lines.append(f"\n[{k}]")
+            lines.extend(f"{kk} = {value(vv)}" for kk, vv in v.items())
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,385 @@
+"""The PILCO learning loop: random rollouts, then {fit model, optimise policy, roll out} × N.
+
+Every episode is saved to the run directory and the run is checkpointed after each one (see
+:mod:`safe_pilco.runs`), so an interrupted run resumes without losing or repeating episodes. All
+randomness is derived from ``(seed, episode index)``, so a resumed run continues exactly as the
+uninterrupted one would have.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from .controllers import Controller, LinearController, RBFController
+from .costs import Cost, FeatureCost, NormalizedCost, QuadraticCost, SaturatingCost
+from .experiments import ConfigError, to_toml, validate
+from .features import StateFeatures, select
+from .models import MGPR
+from .pilco import PILCO
+from .rollout import Episode, controller_policy, random_policy, rollout, training_pairs
+from .runs import RunDirectory, atomic_write_npz, atomic_write_text, load_npz, metrics_csv, sha256
+from .transforms import StateNormalizer
+
+Progress = Callable[[str], None]
+
+
+def make_env(config: dict[str, Any]) -> gym.Env:
+    """The configured gymnasium environment (the project's environments are registered first)."""
+    import safe_pilco_envs  # noqa: F401  (registers the SafePilco/ environments)
+
+    try:
+        return gym.make(config["env"], **config["env_kwargs"])
+    except gym.error.Error as exc:
+        raise ConfigError(f"env: cannot make {config['env']!r}: {exc}") from exc
+    except TypeError as exc:
+        raise ConfigError(f"env_kwargs: rejected by {config['env']!r}: {exc}") from exc
+
+
+def build_cost(config: dict[str, Any], features: StateFeatures) -> Cost:
+    """The configured cost on the raw state (possibly through the sin/cos features)."""
+    spec = config["cost"]
+    dim = features.feature_dim if spec["on"] == "features" else features.state_dim
+    target = torch.tensor(spec["target"], dtype=torch.float64)
+    weights = torch.tensor(spec["weights"], dtype=torch.float64)
+    if target.shape != (dim,):
+        raise ConfigError(
+            f"cost.target: expected {dim} numbers for cost.on = {spec['on']!r}, got {len(spec['target'])}"
+        )
+    if weights.shape not in ((dim,), (dim, dim)):
+        raise ConfigError(
+            f"cost.weights: expected {dim} numbers or a {dim}x{dim} matrix, got shape {tuple(weights.shape)}"
+        )
+    try:
+        base: Cost = (SaturatingCost if spec["type"] == "saturating" else QuadraticCost)(
+            target, weights
+        )
+    except ValueError as exc:
+        raise ConfigError(f"cost.weights: {exc}") from exc
+    return FeatureCost(base, features) if spec["on"] == "features" else base
+
+
+def _success(config: dict[str, Any], episode: Episode, step_costs: np.ndarray) -> bool:
+    spec = config["success"]
+    if spec["type"] == "terminated":
+        return episode.terminated
+    if spec["type"] == "no_termination":
+        return (not episode.terminated) and episode.length == config["horizon"]
+    if episode.length < config["horizon"] or episode.length < spec["steps"]:
+        return False
+    return bool(step_costs[-spec["steps"] :].mean() <= spec["threshold"])
+
+
+class LearningLoop:
+    """One run of the loop in a run directory (new, or resumed from its checkpoint)."""
+
+    def __init__(
+        self, config: dict[str, Any], run_dir: Path | str, *, progress: Progress | None = None
+    ):
+        validate(config)
+        self.config = config
+        self.run = RunDirectory(run_dir)
+        self.say: Progress = progress or (lambda message: print(message, flush=True))
+        self.env = make_env(config)
+        obs_space, act_space = self.env.observation_space, self.env.action_space
+        if not isinstance(act_space, gym.spaces.Box) or not isinstance(obs_space, gym.spaces.Box):
+            raise ConfigError(f"env: {config['env']!r} needs Box observation and action spaces")
+        self.state_dim = int(np.prod(obs_space.shape))
+        self.action_dim = int(np.prod(act_space.shape))
+        self.features = StateFeatures(self.state_dim, tuple(config["angle_dims"]))
+        init = config["initial_state"]
+        if len(init["mean"]) != self.state_dim:
+            raise ConfigError(
+                f"initial_state.mean: expected {self.state_dim} numbers for {config['env']!r}, got {len(init['mean'])}"
+            )
+        self.initial_mean = torch.tensor(init["mean"], dtype=torch.float64)
+        self.initial_cov = torch.diag(torch.tensor(init["std"], dtype=torch.float64) ** 2)
+        max_action = config["controller"]["max_action"] or list(np.asarray(act_space.high, float))
+        if len(max_action) != self.action_dim:
+            raise ConfigError(
+                f"controller.max_action: expected {self.action_dim} numbers, got {len(max_action)}"
+            )
+        self.max_action = torch.tensor(max_action, dtype=torch.float64)
+        self.raw_cost = build_cost(config, self.features)
+        self.episodes: list[Episode] = []
+        self.rows: list[dict[str, Any]] = []
+        self.normalizer: StateNormalizer | None = None
+        self.model: MGPR | None = None
+        self.controller: Controller | None = None
+
+    # ------------------------------------------------------------------------------ set-up
+    @property
+    def total_episodes(self) -> int:
+        return self.config["random_rollouts"] + self.config["iterations"]
+
+    def _seed(self, episode: int, salt: int) -> int:
+        return (self.config["seed"] * 1_000_003 + episode * 101 + salt) % (2**31 - 1)
+
+    def _new_controller(self) -> Controller:
+        assert self.normalizer is not None
+        F, n_pol = self.action_dim, len(self.features.policy_dims)  # type: ignore[arg-type]
+        spec = self.config["controller"]
+        gen = torch.Generator().manual_seed(self._seed(0, 7))
+        if spec["type"] == "linear":
+            return LinearController(n_pol, F, self.max_action, spec["squash"], generator=gen)
+        m_z, s_z = self.normalizer.normalize_gaussian(self.initial_mean, self.initial_cov)
+        m_phi, s_phi, _ = self.features.moments(m_z, s_z)
+        m_pol, s_pol = select(m_phi, s_phi, self.features.policy_dims)  # type: ignore[arg-type]
+        s_pol = 0.5 * (s_pol + s_pol.T) + 1e-9 * torch.eye(n_pol, dtype=torch.float64)
+        return RBFController(
+            n_pol,
+            F,
+            spec["num_basis"],
+            self.max_action,
+            spec["squash"],
+            initial_mean=m_pol,
+            initial_cov=s_pol,
+            generator=gen,
+        )
+
+    # ---------------------------------------------------------------------- persistence
+    def _save(
+        self, index: int, episode: Episode, predictions: dict[str, np.ndarray], row: dict[str, Any]
+    ) -> None:
+        self.episodes.append(episode)
+        self.rows.append(row)
+        arrays = episode.to_arrays() | predictions
+        atomic_write_npz(self.run.episode_path(index), arrays)
+        atomic_write_npz(self.run.root / "data.npz", self._data_arrays())
+        atomic_write_text(self.run.root / "metrics.csv", metrics_csv(self.rows))
+        checkpoint: dict[str, dict[str, np.ndarray]] = {}
+        if self.model is not None:
+            checkpoint["model"] = {
+                "lengthscales": self.model.lengthscales.detach().numpy(),
+                "signal_variance": self.model.signal_variance.detach().numpy(),
+                "noise_variance": self.model.noise_variance.detach().numpy(),
+            }
+        if self.controller is not None:
+            checkpoint["controller"] = {
+                k: v.detach().numpy()
+                for k, v in self.controller.state_dict().items()
+                if v is not None
+            }
+        state = {
+            "episodes_done": len(self.episodes),
+            "rows": self.rows,
+            "episode_checksums": [
+                sha256(self.run.episode_path(i)) for i in range(len(self.episodes))
+            ],
+            "normalizer": None if self.normalizer is None else self.normalizer.state_dict(),
+        }
+        self.run.write_checkpoint(state, checkpoint)
+
+    def _data_arrays(self) -> dict[str, np.ndarray]:
+        eps = self.episodes
+        return {
+            "episode": np.concatenate([np.full(e.length, i) for i, e in enumerate(eps)]),
+            "state": np.concatenate([e.states[:-1] for e in eps]),
+            "action": np.concatenate([e.actions for e in eps]),
+            "next_state": np.concatenate([e.states[1:] for e in eps]),
+            "reward": np.concatenate([e.rewards for e in eps]),
+            "violation": np.concatenate([e.violations for e in eps]),
+        }
+
+    def restore(self) -> int:
+        """Load the checkpoint (if any); returns the number of finished episodes."""
+        loaded = self.run.read_checkpoint()
+        if loaded is None:
+            return 0
+        state, arrays = loaded
+        done = int(state["episodes_done"])
+        for i in range(done):
+            path = self.run.episode_path(i)
+            if not path.exists() or sha256(path) != state["episode_checksums"][i]:
+                raise ValueError(f"{path}: missing or does not match the checkpoint's checksum")
+            self.episodes.append(Episode.from_arrays(load_npz(path)))
+        self.rows = list(state["rows"])[:done]
+        if state.get("normalizer") is not None:
+            self.normalizer = StateNormalizer.from_state_dict(state["normalizer"])
+        if "controller" in arrays:
+            self.controller = self._new_controller()
+            self.controller.load_state_dict(
+                {k: torch.as_tensor(v) for k, v in arrays["controller"].items()}
+            )
+        if "model" in arrays:
+            X, Y = self._training_data()
+            m = arrays["model"]
+            self.model = MGPR(
+                X,
+                Y,
+                torch.as_tensor(m["lengthscales"]),
+                torch.as_tensor(m["signal_variance"]),
+                torch.as_tensor(m["noise_variance"]),
+                noise_floor=self.config["model"]["noise_floor"],
+            )
+        # Files of an episode that was being written when the run stopped are rewritten later;
+        # the metrics and data files are regenerated from the checkpoint now.
+        atomic_write_text(self.run.root / "metrics.csv", metrics_csv(self.rows))
+        if self.episodes:
+            atomic_write_npz(self.run.root / "data.npz", self._data_arrays())
+        return done
+
+    # --------------------------------------------------------------------------- the loop
+    def _training_data(self) -> tuple[torch.Tensor, torch.Tensor]:
+        assert self.normalizer is not None
+        X, Y = training_pairs(self.episodes, self.normalizer, self.features)
+        limit = self.config["model"]["max_data"]
+        if limit and X.shape[0] > limit:
+            X, Y = X[-limit:], Y[-limit:]
+        return X, Y
+
+    def run_all(self) -> list[dict[str, Any]]:
+        """Run (or continue) the loop to the configured number of episodes."""
+        torch.set_num_threads(self.config["threads"])
+        self.run.root.mkdir(parents=True, exist_ok=True)
+        if not self.run.config_path.exists():
+            atomic_write_text(self.run.config_path, to_toml(self.config))
+        start = self.restore()
+        if start:
+            self.say(f"resuming {self.run.root} after {start} of {self.total_episodes} episodes")
+        for index in range(start, self.total_episodes):
+            if index < self.config["random_rollouts"]:
+                self._random_episode(index)
+            else:
+                self._learned_episode(index)
+        self.env.close()
+        return self.rows
+
+    def _episode_row(self, index: int, kind: str, episode: Episode, **extra: Any) -> dict[str, Any]:
+        states = torch.as_tensor(episode.states[1:], dtype=torch.float64)
+        step_costs = self.raw_cost.value(states).numpy()
+        return {
+            "episode": index,
+            "kind": kind,
+            "steps": episode.length,
+            "realised_cost": float(step_costs.sum()),
+            "realised_return": float(episode.rewards.sum()),
+            "violations": int(episode.violations.sum()),
+            "success": int(_success(self.config, episode, step_costs)),
+            **extra,
+        }
+
+    def _random_episode(self, index: int) -> None:
+        t0 = time.perf_counter()
+        rng = np.random.default_rng(self._seed(index, 1))
+        episode = rollout(
+            self.env,
+            random_policy(self.env.action_space, rng),
+            self.config["horizon"],
+            subs=self.config["subs"],
+            seed=self._seed(index, 2),
+        )
+        seconds = time.perf_counter() - t0
+        row = self._episode_row(index, "random", episode, rollout_seconds=round(seconds, 3))
+        self._save(index, episode, {}, row)
+        self.say(
+            f"episode {index}: random rollout, {episode.length} steps, realised cost "
+            f"{row['realised_cost']:.2f}, violations {row['violations']}"
+        )
+
+    def _learned_episode(self, index: int) -> None:
+        cfg = self.config
+        if self.normalizer is None:
+            if cfg["normalize"]:
+                states = np.concatenate([e.states for e in self.episodes])
+                self.normalizer = StateNormalizer.from_data(states, cfg["angle_dims"])
+            else:
+                self.normalizer = StateNormalizer.identity(self.state_dim)
+        first = self.controller is None
+        if self.controller is None:
+            self.controller = self._new_controller()
+        X, Y = self._training_data()
+        t0 = time.perf_counter()
+        if self.model is None:
+            self.model = MGPR(X, Y, noise_floor=cfg["model"]["noise_floor"])
+        else:
+            self.model.set_data(X, Y)
+        fit = self.model.fit(
+            restarts=cfg["model"]["restarts"],
+            maxiter=cfg["model"]["maxiter"],
+            seed=self._seed(index, 3),
+        )
+        t1 = time.perf_counter()
+        m_z, s_z = self.normalizer.normalize_gaussian(self.initial_mean, self.initial_cov)
+        pilco = PILCO(
+            self.model,
+            self.controller,
+            NormalizedCost(self.raw_cost, self.normalizer),
+            cfg["horizon"],
+            m_z,
+            s_z,
+            features=self.features,
+        )
+        restarts = cfg["policy"]["initial_restarts"] if first else cfg["policy"]["restarts"]
+        search = pilco.optimize_policy(
+            maxiter=cfg["policy"]["maxiter"], restarts=restarts, seed=self._seed(index, 4)
+        )
+        t2 = time.perf_counter()
+        with torch.no_grad():
+            means, covs = pilco.propagate()
+            cost_mean, cost_var = pilco.cost.moments(means[1:], covs[1:], True)
+            raw_means, raw_covs = self.normalizer.to_raw_gaussian(means, covs)
+        predicted = float(cost_mean.sum())
+        std_bound = float(cost_var.clamp_min(0).sqrt().sum())
+        policy = controller_policy(self.controller, self.normalizer, self.features)
+        episode = rollout(
+            self.env, policy, cfg["horizon"], subs=cfg["subs"], seed=self._seed(index, 2)
+        )
+        t3 = time.perf_counter()
+        predictions = {
+            "predicted_means": raw_means.numpy(),
+            "predicted_covs": raw_covs.numpy(),
+            "predicted_cost_mean": cost_mean.numpy(),
+            "predicted_cost_var": cost_var.numpy(),
+        }
+        row = self._episode_row(
+            index,
+            "learned",
+            episode,
+            predicted_cost=round(predicted, 6),
+            predicted_cost_std_bound=round(std_bound, 6),
+            model_seconds=round(t1 - t0, 3),
+            policy_seconds=round(t2 - t1, 3),
+            rollout_seconds=round(t3 - t2, 3),
+            log_evidence=round(float(fit.log_marginal_likelihood.sum()), 3),
+            num_data=int(X.shape[0]),
+        )
+        self._save(index, episode, predictions, row)
+        self.say(
+            f"episode {index}: model fit {t1 - t0:.1f} s (n = {X.shape[0]}), policy search "
+            f"{t2 - t1:.1f} s ({search.evaluations} evaluations), predicted cost {predicted:.2f} "
+            f"(std <= {std_bound:.2f}), realised {row['realised_cost']:.2f}, "
+            f"violations {row['violations']}, success {bool(row['success'])}"
+        )
+        if not math.isfinite(predicted):
+            raise RuntimeError("the predicted cost is not finite")
+
+
+def run_experiment(
+    config: dict[str, Any], run_dir: Path | str, *, progress: Progress | None = None
+) -> list[dict[str, Any]]:
+    """Run an experiment into ``run_dir`` (continuing it if it has a checkpoint)."""
+    return LearningLoop(config, run_dir, progress=progress).run_all()
+
+
+def resume_experiment(
+    run_dir: Path | str, *, progress: Progress | None = None
+) -> list[dict[str, Any]]:
+    """Continue the run in ``run_dir`` with the configuration saved there."""
+    import tomllib
+
+    path = Path(run_dir) / "config.toml"
+    if not path.exists():
+        raise ConfigError(f"{run_dir}: not a run directory (no config.toml)")
+    config = tomllib.loads(path.read_text())
+    from .experiments import DEFAULTS, _merge
+
+    config = _merge(DEFAULTS, config)
+    return run_experiment(config, run_dir, progress=progress)
