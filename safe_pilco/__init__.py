@@ -1,5 +1,6 @@
 """safe_pilco: PILCO and Safe-PILCO — data-efficient, safe model-based RL in PyTorch."""
 
+from .constraints import BoxConstraint, Constraint, EllipsoidObstacle, HalfspaceConstraint
 from .controllers import Controller, LinearController, RBFController
 from .costs import Cost, CostSum, QuadraticCost, SaturatingCost
 from .errors import NumericalError
@@ -11,10 +12,14 @@ __version__ = "0.1.0"
 __all__ = [
     "MGPR",
     "PILCO",
+    "BoxConstraint",
+    "Constraint",
     "Controller",
     "Cost",
     "CostSum",
+    "EllipsoidObstacle",
     "FitResult",
+    "HalfspaceConstraint",
     "LinearController",
     "NumericalError",
     "PolicyResult",

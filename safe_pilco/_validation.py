@@ -20,14 +20,18 @@ def as_tensor(
     dtype: torch.dtype | None = None,
     device: torch.device | None = None,
 ) -> Tensor:
-    """Convert ``value`` to a floating tensor, defaulting to float64 for non-float input."""
+    """Convert ``value`` to a floating tensor.
+
+    Tensors keep their floating dtype and device unless ``dtype``/``device`` are given; Python
+    numbers, lists and arrays become float64 (never torch's float32 default).
+    """
     if isinstance(value, Tensor):
         tensor = value
         if dtype is not None or device is not None:
             tensor = tensor.to(dtype=dtype or tensor.dtype, device=device or tensor.device)
     else:
         try:
-            tensor = torch.as_tensor(value, dtype=dtype, device=device)
+            tensor = torch.as_tensor(value, dtype=dtype or torch.float64, device=device)
         except (TypeError, ValueError, RuntimeError) as exc:
             raise TypeError(
                 f"{name}: expected a tensor or array of numbers, got {value!r}"
