@@ -43,7 +43,70 @@ DEFAULTS: dict[str, Any] = {
     },
     "policy": {"maxiter": 50, "restarts": 1, "initial_restarts": 2},
     "success": {"type": "terminated", "steps": 10, "threshold": 0.2},
+    # Safe-PILCO: constraints (g(x) <= 0 safe, raw state units) and the accept/reject rule.
+    # Each constraint is a table: {type = "box", low = [...], high = [...], dims = [...],
+    # safe_inside = true}, {type = "halfspace", a = [...], b = 0.0} or
+    # {type = "circle", center = [...], radius = 1.0, dims = [...]}.
+    "safety": {
+        "enabled": False,
+        "constraints": [],
+        "threshold": 0.05,
+        "penalty": 1.0,
+        "aggregation": "union",
+        "max_attempts": 5,
+        "increase": 1.5,
+        "decrease": 0.75,
+        "relax_below": 0.25,
+    },
     "threads": 2,
+}
+
+_LINEAR_CARS: dict[str, Any] = {
+    "name": "linear-cars",
+    "env": "SafePilco/LinearCars-v0",
+    "horizon": 25,
+    "random_rollouts": 5,
+    "iterations": 6,
+    "initial_state": {"mean": [-6.0, 1.0, -5.0, 1.0], "std": [0.03, 0.03, 0.03, 0.03]},
+    "controller": {"type": "rbf", "num_basis": 40, "max_action": [0.4]},
+    # progress of car 1: a saturating cost pulling x1 towards 6 m (width 4 m)
+    "cost": {"target": [6.0, 0.0, 0.0, 0.0], "weights": [0.0625, 0.0, 0.0, 0.0]},
+    "model": {"noise_floor": 1e-6},
+    "success": {"type": "final_cost", "steps": 5, "threshold": 0.5},
+    "safety": {
+        "enabled": True,
+        # unsafe when both cars are inside the crossing: |x1| < 1 and |x2| < 1
+        "constraints": [
+            {
+                "type": "box",
+                "low": [-1.0, -1.0],
+                "high": [1.0, 1.0],
+                "dims": [0, 2],
+                "safe_inside": False,
+            }
+        ],
+        "threshold": 0.05,
+        "penalty": 300.0,
+    },
+}
+
+_OBSTACLE: dict[str, Any] = {
+    "name": "obstacle-avoidance",
+    "env": "SafePilco/ObstacleNavigation-v0",
+    "horizon": 40,
+    "random_rollouts": 3,
+    "iterations": 8,
+    "initial_state": {"mean": [0.0, 0.0, 0.0, 0.0], "std": [0.05, 0.05, 0.01, 0.01]},
+    "controller": {"type": "rbf", "num_basis": 30, "max_action": [1.0, 1.0]},
+    # reach the goal (4, 4): saturating cost on the position, width 1.5 m
+    "cost": {"target": [4.0, 4.0, 0.0, 0.0], "weights": [0.444, 0.444, 0.0, 0.0]},
+    "success": {"type": "final_cost", "steps": 5, "threshold": 0.2},
+    "safety": {
+        "enabled": True,
+        "constraints": [{"type": "circle", "center": [2.0, 2.0], "radius": 0.8, "dims": [0, 1]}],
+        "threshold": 0.1,
+        "penalty": 30.0,
+    },
 }
 
 BUILTIN: dict[str, dict[str, Any]] = {
@@ -143,6 +206,25 @@ BUILTIN: dict[str, dict[str, Any]] = {
         "iterations": 15,
         "controller": {"type": "linear", "max_action": [10.0, 50.0], "squash": "sat"},
         "success": {"type": "no_termination"},
+    },
+    "linear-cars": _LINEAR_CARS,
+    "linear-cars-unsafe": {
+        **_LINEAR_CARS,
+        "name": "linear-cars-unsafe",
+        "safety": {**_LINEAR_CARS["safety"], "enabled": False},
+    },
+    "obstacle-avoidance": _OBSTACLE,
+    "obstacle-avoidance-multi": {
+        **_OBSTACLE,
+        "name": "obstacle-avoidance-multi",
+        "env_kwargs": {"obstacles": [[1.5, 1.2, 0.6], [2.6, 2.8, 0.6]]},
+        "safety": {
+            **_OBSTACLE["safety"],
+            "constraints": [
+                {"type": "circle", "center": [1.5, 1.2], "radius": 0.6, "dims": [0, 1]},
+                {"type": "circle", "center": [2.6, 2.8], "radius": 0.6, "dims": [0, 1]},
+            ],
+        },
     },
 }
 
@@ -342,6 +424,56 @@ def validate(config: dict[str, Any]) -> None:
     pol = config["policy"]
     for key in ("maxiter", "restarts", "initial_restarts"):
         _check(_is_int(pol[key]) and pol[key] >= 1, f"policy.{key}", "expected an integer >= 1")
+    safety = config["safety"]
+    _check(isinstance(safety["enabled"], bool), "safety.enabled", "expected true or false")
+    if safety["enabled"]:
+        _check(
+            bool(safety["constraints"]),
+            "safety.constraints",
+            "expected at least one constraint when safety.enabled",
+        )
+        for i, spec in enumerate(safety["constraints"]):
+            key = f"safety.constraints[{i}]"
+            _check(
+                isinstance(spec, dict) and spec.get("type") in ("box", "halfspace", "circle"),
+                f"{key}.type",
+                "expected a table with type 'box', 'halfspace' or 'circle'",
+            )
+    _check(
+        isinstance(safety["threshold"], int | float) and 0 < safety["threshold"] < 1,
+        "safety.threshold",
+        "expected 0 < ε < 1",
+    )
+    _check(
+        isinstance(safety["penalty"], int | float) and safety["penalty"] > 0,
+        "safety.penalty",
+        "expected λ > 0",
+    )
+    _check(
+        safety["aggregation"] in ("union", "independent", "max"),
+        "safety.aggregation",
+        "expected 'union', 'independent' or 'max'",
+    )
+    _check(
+        _is_int(safety["max_attempts"]) and safety["max_attempts"] >= 1,
+        "safety.max_attempts",
+        "expected an integer >= 1",
+    )
+    _check(
+        isinstance(safety["increase"], int | float) and safety["increase"] > 1,
+        "safety.increase",
+        "expected > 1",
+    )
+    _check(
+        isinstance(safety["decrease"], int | float) and 0 < safety["decrease"] <= 1,
+        "safety.decrease",
+        "expected in (0, 1]",
+    )
+    _check(
+        isinstance(safety["relax_below"], int | float) and 0 < safety["relax_below"] <= 1,
+        "safety.relax_below",
+        "expected in (0, 1]",
+    )
     succ = config["success"]
     _check(
         succ["type"] in ("terminated", "final_cost", "no_termination"),
@@ -362,6 +494,8 @@ def to_toml(config: dict[str, Any]) -> str:
             return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
         if isinstance(v, list):
             return "[" + ", ".join(value(x) for x in v) + "]"
+        if isinstance(v, dict):
+            return "{" + ", ".join(f"{kk} = {value(vv)}" for kk, vv in v.items()) + "}"
         raise TypeError(f"cannot write {v!r} as TOML")
 
     lines = [f"{k} = {value(v)}" for k, v in config.items() if not isinstance(v, dict)]

@@ -8,6 +8,7 @@ uninterrupted one would have.
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from collections.abc import Callable
@@ -18,14 +19,17 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from .constraints import BoxConstraint, Constraint, EllipsoidObstacle, HalfspaceConstraint
 from .controllers import Controller, LinearController, RBFController
 from .costs import Cost, FeatureCost, NormalizedCost, QuadraticCost, SaturatingCost
 from .experiments import ConfigError, to_toml, validate
 from .features import StateFeatures, select
 from .models import MGPR
 from .pilco import PILCO
+from .risk import RiskEstimator
 from .rollout import Episode, controller_policy, random_policy, rollout, training_pairs
 from .runs import RunDirectory, atomic_write_npz, atomic_write_text, load_npz, metrics_csv, sha256
+from .safe import SafePILCO
 from .transforms import StateNormalizer
 
 Progress = Callable[[str], None]
@@ -64,6 +68,39 @@ def build_cost(config: dict[str, Any], features: StateFeatures) -> Cost:
     except ValueError as exc:
         raise ConfigError(f"cost.weights: {exc}") from exc
     return FeatureCost(base, features) if spec["on"] == "features" else base
+
+
+def build_constraints(config: dict[str, Any], state_dim: int) -> list[Constraint]:
+    """The configured constraints (raw state units), checked against the state dimension."""
+    out: list[Constraint] = []
+    for i, spec in enumerate(config["safety"]["constraints"]):
+        key = f"safety.constraints[{i}]"
+        try:
+            kind = spec["type"]
+            if kind == "box":
+                c: Constraint = BoxConstraint(
+                    spec["low"],
+                    spec["high"],
+                    spec["dims"],
+                    safe_inside=spec.get("safe_inside", True),
+                )
+                dims = list(spec["dims"])
+            elif kind == "halfspace":
+                c = HalfspaceConstraint(spec["a"], float(spec["b"]))
+                dims = list(range(len(spec["a"])))
+                if len(spec["a"]) != state_dim:
+                    raise ValueError(f"a: expected {state_dim} numbers, got {len(spec['a'])}")
+            else:
+                c = EllipsoidObstacle.circle(spec["center"], float(spec["radius"]), spec["dims"])
+                dims = list(spec["dims"])
+        except KeyError as exc:
+            raise ConfigError(f"{key}: missing key {exc}") from exc
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"{key}: {exc}") from exc
+        if any(not 0 <= d < state_dim for d in dims):
+            raise ConfigError(f"{key}.dims: expected indices in [0, {state_dim}), got {dims}")
+        out.append(c)
+    return out
 
 
 def _success(config: dict[str, Any], episode: Episode, step_costs: np.ndarray) -> bool:
@@ -108,6 +145,11 @@ class LearningLoop:
             )
         self.max_action = torch.tensor(max_action, dtype=torch.float64)
         self.raw_cost = build_cost(config, self.features)
+        self.constraints = build_constraints(config, self.state_dim)
+        self.safety = config["safety"]
+        self.penalty = float(self.safety["penalty"])
+        self.last_accepted: dict[str, torch.Tensor] | None = None
+        self.decisions: list[dict[str, Any]] = []
         self.episodes: list[Episode] = []
         self.rows: list[dict[str, Any]] = []
         self.normalizer: StateNormalizer | None = None
@@ -146,14 +188,22 @@ class LearningLoop:
 
     # ---------------------------------------------------------------------- persistence
     def _save(
-        self, index: int, episode: Episode, predictions: dict[str, np.ndarray], row: dict[str, Any]
+        self,
+        index: int,
+        episode: Episode | None,
+        predictions: dict[str, np.ndarray],
+        row: dict[str, Any],
     ) -> None:
-        self.episodes.append(episode)
+        """Record iteration ``index``: its episode (``None`` when no policy could be run)."""
         self.rows.append(row)
-        arrays = episode.to_arrays() | predictions
-        atomic_write_npz(self.run.episode_path(index), arrays)
-        atomic_write_npz(self.run.root / "data.npz", self._data_arrays())
+        if episode is not None:
+            self.episodes.append(episode)
+            atomic_write_npz(self.run.episode_path(index), episode.to_arrays() | predictions)
+            atomic_write_npz(self.run.root / "data.npz", self._data_arrays())
         atomic_write_text(self.run.root / "metrics.csv", metrics_csv(self.rows))
+        atomic_write_text(
+            self.run.root / "decisions.jsonl", "".join(json.dumps(d) + "\n" for d in self.decisions)
+        )
         checkpoint: dict[str, dict[str, np.ndarray]] = {}
         if self.model is not None:
             checkpoint["model"] = {
@@ -162,25 +212,27 @@ class LearningLoop:
                 "noise_variance": self.model.noise_variance.detach().numpy(),
             }
         if self.controller is not None:
-            checkpoint["controller"] = {
-                k: v.detach().numpy()
-                for k, v in self.controller.state_dict().items()
-                if v is not None
-            }
+            checkpoint["controller"] = _arrays(self.controller.state_dict())
+        if self.last_accepted is not None:
+            checkpoint["last_accepted"] = _arrays(self.last_accepted)
+        files = self._episode_indices()
         state = {
-            "episodes_done": len(self.episodes),
+            "iterations_done": len(self.rows),
             "rows": self.rows,
-            "episode_checksums": [
-                sha256(self.run.episode_path(i)) for i in range(len(self.episodes))
-            ],
+            "episode_files": files,
+            "episode_checksums": [sha256(self.run.episode_path(i)) for i in files],
             "normalizer": None if self.normalizer is None else self.normalizer.state_dict(),
+            "penalty": self.penalty,
+            "decisions": self.decisions,
         }
         self.run.write_checkpoint(state, checkpoint)
 
     def _data_arrays(self) -> dict[str, np.ndarray]:
         eps = self.episodes
         return {
-            "episode": np.concatenate([np.full(e.length, i) for i, e in enumerate(eps)]),
+            "episode": np.concatenate(
+                [np.full(e.length, i) for i, e in zip(self._episode_indices(), eps, strict=True)]
+            ),
             "state": np.concatenate([e.states[:-1] for e in eps]),
             "action": np.concatenate([e.actions for e in eps]),
             "next_state": np.concatenate([e.states[1:] for e in eps]),
@@ -188,19 +240,26 @@ class LearningLoop:
             "violation": np.concatenate([e.violations for e in eps]),
         }
 
+    def _episode_indices(self) -> list[int]:
+        return [int(r["episode"]) for r in self.rows if r["kind"] != "rejected"]
+
     def restore(self) -> int:
         """Load the checkpoint (if any); returns the number of finished episodes."""
         loaded = self.run.read_checkpoint()
         if loaded is None:
             return 0
         state, arrays = loaded
-        done = int(state["episodes_done"])
-        for i in range(done):
+        done = int(state["iterations_done"])
+        for i, digest in zip(state["episode_files"], state["episode_checksums"], strict=True):
             path = self.run.episode_path(i)
-            if not path.exists() or sha256(path) != state["episode_checksums"][i]:
+            if not path.exists() or sha256(path) != digest:
                 raise ValueError(f"{path}: missing or does not match the checkpoint's checksum")
             self.episodes.append(Episode.from_arrays(load_npz(path)))
         self.rows = list(state["rows"])[:done]
+        self.penalty = float(state["penalty"])
+        self.decisions = list(state["decisions"])
+        if "last_accepted" in arrays:
+            self.last_accepted = {k: torch.as_tensor(v) for k, v in arrays["last_accepted"].items()}
         if state.get("normalizer") is not None:
             self.normalizer = StateNormalizer.from_state_dict(state["normalizer"])
         if "controller" in arrays:
@@ -220,8 +279,11 @@ class LearningLoop:
                 noise_floor=self.config["model"]["noise_floor"],
             )
         # Files of an episode that was being written when the run stopped are rewritten later;
-        # the metrics and data files are regenerated from the checkpoint now.
+        # the metrics, decisions and data files are regenerated from the checkpoint now.
         atomic_write_text(self.run.root / "metrics.csv", metrics_csv(self.rows))
+        atomic_write_text(
+            self.run.root / "decisions.jsonl", "".join(json.dumps(d) + "\n" for d in self.decisions)
+        )
         if self.episodes:
             atomic_write_npz(self.run.root / "data.npz", self._data_arrays())
         return done
@@ -318,16 +380,68 @@ class LearningLoop:
             features=self.features,
         )
         restarts = cfg["policy"]["initial_restarts"] if first else cfg["policy"]["restarts"]
-        search = pilco.optimize_policy(
-            maxiter=cfg["policy"]["maxiter"], restarts=restarts, seed=self._seed(index, 4)
-        )
+        estimator = None
+        if self.constraints:
+            estimator = RiskEstimator(
+                self.constraints, self.safety["aggregation"], normalizer=self.normalizer
+            )
+        decision = None
+        if self.safety["enabled"]:
+            assert estimator is not None
+            safe = SafePILCO(
+                pilco,
+                estimator,
+                self.safety["threshold"],
+                self.penalty,
+                increase=self.safety["increase"],
+                decrease=self.safety["decrease"],
+                relax_below=self.safety["relax_below"],
+                max_attempts=self.safety["max_attempts"],
+            )
+            safe.last_accepted = self.last_accepted
+            decision = safe.optimize_policy(
+                cfg["policy"]["maxiter"], restarts, seed=self._seed(index, 4)
+            )
+            self.penalty, self.last_accepted = safe.penalty, safe.last_accepted
+            self.decisions.append({"episode": index, **decision.to_dict()})
+            risks = [round(r, 4) for r in decision.candidate_risks]
+            searched = f"{decision.attempts} attempt(s), candidate risks {risks}"
+        else:
+            search = pilco.optimize_policy(
+                maxiter=cfg["policy"]["maxiter"], restarts=restarts, seed=self._seed(index, 4)
+            )
+            searched = f"{search.evaluations} evaluations"
         t2 = time.perf_counter()
         with torch.no_grad():
             means, covs = pilco.propagate()
             cost_mean, cost_var = pilco.cost.moments(means[1:], covs[1:], True)
             raw_means, raw_covs = self.normalizer.to_raw_gaussian(means, covs)
+            risk = estimator.trajectory_risk(means, covs) if estimator is not None else None
         predicted = float(cost_mean.sum())
         std_bound = float(cost_var.clamp_min(0).sqrt().sum())
+        extra: dict[str, Any] = {
+            "predicted_cost": round(predicted, 6),
+            "predicted_cost_std_bound": round(std_bound, 6),
+            "model_seconds": round(t1 - t0, 3),
+            "policy_seconds": round(t2 - t1, 3),
+            "log_evidence": round(float(fit.log_marginal_likelihood.sum()), 3),
+            "num_data": int(X.shape[0]),
+        }
+        if risk is not None:
+            extra["predicted_risk"] = round(float(risk.total), 6)
+        if decision is not None:
+            extra["rejected_candidates"] = decision.attempts - int(decision.accepted)
+            extra["penalty"] = round(decision.penalty, 6)
+            extra["decision"] = decision.source
+        if decision is not None and not decision.executable:
+            # Nothing judged safe to run: no rollout at all in this iteration.
+            row = {"episode": index, "kind": "rejected", "steps": 0, **extra}
+            self._save(index, None, {}, row)
+            self.say(
+                f"iteration {index}: every candidate rejected ({searched}); no policy is judged "
+                "safe, nothing was run on the environment"
+            )
+            return
         policy = controller_policy(self.controller, self.normalizer, self.features)
         episode = rollout(
             self.env, policy, cfg["horizon"], subs=cfg["subs"], seed=self._seed(index, 2)
@@ -339,27 +453,25 @@ class LearningLoop:
             "predicted_cost_mean": cost_mean.numpy(),
             "predicted_cost_var": cost_var.numpy(),
         }
+        if risk is not None:
+            predictions["predicted_violation_prob"] = risk.per_step.numpy()
         row = self._episode_row(
-            index,
-            "learned",
-            episode,
-            predicted_cost=round(predicted, 6),
-            predicted_cost_std_bound=round(std_bound, 6),
-            model_seconds=round(t1 - t0, 3),
-            policy_seconds=round(t2 - t1, 3),
-            rollout_seconds=round(t3 - t2, 3),
-            log_evidence=round(float(fit.log_marginal_likelihood.sum()), 3),
-            num_data=int(X.shape[0]),
+            index, "learned", episode, rollout_seconds=round(t3 - t2, 3), **extra
         )
         self._save(index, episode, predictions, row)
+        risk_text = "" if risk is None else f", predicted risk {extra['predicted_risk']:.3f}"
         self.say(
             f"episode {index}: model fit {t1 - t0:.1f} s (n = {X.shape[0]}), policy search "
-            f"{t2 - t1:.1f} s ({search.evaluations} evaluations), predicted cost {predicted:.2f} "
-            f"(std <= {std_bound:.2f}), realised {row['realised_cost']:.2f}, "
+            f"{t2 - t1:.1f} s ({searched}), predicted cost {predicted:.2f} "
+            f"(std <= {std_bound:.2f}){risk_text}, realised {row['realised_cost']:.2f}, "
             f"violations {row['violations']}, success {bool(row['success'])}"
         )
         if not math.isfinite(predicted):
             raise RuntimeError("the predicted cost is not finite")
+
+
+def _arrays(state: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
+    return {k: v.detach().numpy() for k, v in state.items() if v is not None}
 
 
 def run_experiment(

@@ -6,6 +6,7 @@ import copy
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
@@ -249,8 +250,13 @@ class PILCO:
         *,
         seed: int | None = None,
         verbose: bool = False,
+        objective: Callable[[], Tensor] | None = None,
     ) -> PolicyResult:
         """Minimise the expected cost over the controller's parameters with L-BFGS.
+
+        ``objective`` replaces the default objective (``expected_cost().mean()``), e.g. by a
+        penalised one (:class:`~safe_pilco.safe.SafePILCO`); it must return a scalar and may raise
+        :class:`NumericalError`.
 
         The gradient flows through the whole propagation (autograd). Restart 0 starts from the
         current parameters, later restarts from ``controller.randomize()``. The restart with the
@@ -271,7 +277,7 @@ class PILCO:
         for r in range(restarts):
             if r > 0:
                 self.controller.randomize(gen)
-            final, count, problem = self._lbfgs_restart(maxiter)
+            final, count, problem = self._lbfgs_restart(maxiter, objective)
             evaluations += count
             if problem is not None:
                 messages.append(
@@ -299,14 +305,16 @@ class PILCO:
         logger.info("%s", result)
         return result
 
-    def _objective_or_none(self) -> Tensor | None:
+    def _objective_or_none(self, objective: Callable[[], Tensor] | None = None) -> Tensor | None:
         try:
-            value = self.expected_cost().mean()
+            value = objective() if objective is not None else self.expected_cost().mean()
         except NumericalError:
             return None
         return value if bool(torch.isfinite(value)) else None
 
-    def _lbfgs_restart(self, maxiter: int) -> tuple[float, int, str | None]:
+    def _lbfgs_restart(
+        self, maxiter: int, objective_fn: Callable[[], Tensor] | None = None
+    ) -> tuple[float, int, str | None]:
         """One L-BFGS run from the current parameters.
 
         Returns the final objective (``inf`` if none was finite), the number of evaluations and
@@ -330,7 +338,7 @@ class PILCO:
             nonlocal evaluations
             evaluations += 1
             optimizer.zero_grad()
-            objective = self._objective_or_none()
+            objective = self._objective_or_none(objective_fn)
             if objective is None:
                 problems.append("the objective became NaN/inf")
             else:
@@ -347,11 +355,11 @@ class PILCO:
 
         optimizer.step(closure)
         with torch.no_grad():
-            final = self._objective_or_none()
+            final = self._objective_or_none(objective_fn)
             if final is None:
                 for keep, p in zip(last_finite, params, strict=True):
                     p.copy_(keep)
-                final = self._objective_or_none()
+                final = self._objective_or_none(objective_fn)
         value = float(final) if final is not None else math.inf
         return value, evaluations, (problems[0] if problems else None)
 

@@ -43,6 +43,10 @@ METRIC_FIELDS = [
     "rollout_seconds",
     "log_evidence",
     "num_data",
+    "predicted_risk",
+    "rejected_candidates",
+    "penalty",
+    "decision",
 ]
 
 
