@@ -48,7 +48,9 @@ def check_run_directory(run_dir: Path, episodes: int) -> None:
         np.testing.assert_array_equal(ep["states"][:-1], data["state"][data["episode"] == i])
         if rows[i]["kind"] == "learned":
             assert ep["predicted_means"].shape == (7, 2)
-            assert float(rows[i]["predicted_cost"]) == pytest.approx(ep["predicted_cost_mean"].sum(), rel=1e-5)
+            assert float(rows[i]["predicted_cost"]) == pytest.approx(
+                ep["predicted_cost_mean"].sum(), rel=1e-5
+            )
     assert (run_dir / "checkpoint" / "state.json").is_file()
 
 
@@ -64,14 +66,28 @@ def test_same_seed_same_run(tmp_path: Path) -> None:
     a, b = load_npz(tmp_path / "a" / "data.npz"), load_npz(tmp_path / "b" / "data.npz")
     for key in a:
         np.testing.assert_array_equal(a[key], b[key])
-    assert read_metrics(tmp_path / "a")[-1]["realised_cost"] == read_metrics(tmp_path / "b")[-1]["realised_cost"]
+    assert (
+        read_metrics(tmp_path / "a")[-1]["realised_cost"]
+        == read_metrics(tmp_path / "b")[-1]["realised_cost"]
+    )
 
 
 def test_resume_after_kill_neither_loses_nor_repeats_episodes(tmp_path: Path) -> None:
     run_dir = tmp_path / "killed"
     overrides = " ".join(f"--set {o}" for o in TINY)
-    cmd = [sys.executable, "-m", "safe_pilco.cli", "run", "mountain-car", "--out", str(run_dir), *overrides.split()]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    cmd = [
+        sys.executable,
+        "-m",
+        "safe_pilco.cli",
+        "run",
+        "mountain-car",
+        "--out",
+        str(run_dir),
+        *overrides.split(),
+    ]
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True
+    )
     deadline = time.monotonic() + 240
     metrics = run_dir / "metrics.csv"
     # Kill once the first learned episode has started (three episodes written, the fourth under way).
@@ -98,7 +114,7 @@ def test_resume_after_kill_neither_loses_nor_repeats_episodes(tmp_path: Path) ->
 def test_unknown_config_key_is_named() -> None:
     from safe_pilco.experiments import ConfigError
 
-    with pytest.raises(ConfigError, match="policy.max_iter"):
+    with pytest.raises(ConfigError, match=r"policy\.max_iter"):
         load_experiment("mountain-car", ["policy.max_iter=3"])
     with pytest.raises(ConfigError, match="horizon"):
         load_experiment("mountain-car", ["horizon=-1"])
