@@ -155,6 +155,41 @@ def exp_bilinear_sum(
     return _ExpBilinearSum.apply(U2, V2, s2, ba2, bb2, M2).reshape(*lead, P)
 
 
+class _SPDInverseLogdet(torch.autograd.Function):
+    """``(A⁻¹, log|A|)`` of symmetric positive-definite ``A: (..., E, E)`` from one Cholesky factor.
+
+    Backward: ``∂L/∂A = -A⁻¹ Ḡ A⁻¹ + g A⁻¹`` with ``Ḡ`` the symmetrised gradient of the inverse and
+    ``g`` that of the log-determinant (one node instead of the chain of a Cholesky, solves and
+    a log-diagonal sum: at ``E <= 10`` these small matrices cost per-operation overhead only).
+    """
+
+    @staticmethod
+    def forward(ctx, A: Tensor) -> tuple[Tensor, Tensor]:  # type: ignore[override]
+        chol = torch.linalg.cholesky(A)
+        inv = torch.cholesky_inverse(chol)
+        logdet = 2.0 * chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)
+        ctx.save_for_backward(inv)
+        return inv, logdet
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_inv: Tensor, grad_logdet: Tensor) -> Tensor:  # type: ignore[override]
+        (inv,) = ctx.saved_tensors
+        grad = grad_logdet[..., None, None] * inv
+        if grad_inv is not None:
+            sym = 0.5 * (grad_inv + grad_inv.transpose(-1, -2))
+            grad = grad - inv @ sym @ inv
+        return grad
+
+
+def spd_inverse_logdet(A: Tensor) -> tuple[Tensor, Tensor]:
+    """Inverse ``(..., E, E)`` and log-determinant ``(...)`` of SPD ``A: (..., E, E)``.
+
+    The gradient is taken with respect to a symmetric ``A`` (the symmetrised gradient).
+    """
+    return _SPDInverseLogdet.apply(A)
+
+
 @dataclass(frozen=True)
 class SETerms:
     """What the moment matching needs from an SE-ARD GP posterior mean (built once, reused).
@@ -310,23 +345,19 @@ def se_moment_match_factor(
     # Step 1: mean and input-output covariance.
     nu = X - mean[..., None, :]  # (..., n, E)
     nu_scaled = nu[..., None, :, :] * inv_ell[..., :, None, :]  # (..., D, n, E)
-    chol_b = torch.linalg.cholesky(cov[..., None, :, :] * c.scale_b + eye)  # (..., D, E, E)
-    w_b = torch.linalg.solve_triangular(chol_b, nu_scaled.transpose(-1, -2), upper=False)
-    log_det_b = 2.0 * chol_b.diagonal(dim1=-2, dim2=-1).log().sum(-1)  # (..., D)
+    inv_b, log_det_b = spd_inverse_logdet(cov[..., None, :, :] * c.scale_b + eye)  # (..., D, E, E)
+    t_b = torch.matmul(nu_scaled, inv_b)  # (..., D, n, E) = ν̃ B⁻¹
     q = torch.exp(
-        (terms.log_signal_variance - 0.5 * log_det_b)[..., None] - 0.5 * w_b.square().sum(-2)
+        (terms.log_signal_variance - 0.5 * log_det_b)[..., None] - 0.5 * (t_b * nu_scaled).sum(-1)
     )
     beta_q = terms.beta * q  # (..., D, n)
     mean_f = beta_q.sum(-1)
-    v = torch.linalg.solve_triangular(
-        chol_b.transpose(-1, -2), torch.matmul(w_b, beta_q[..., None]), upper=True
-    )  # (..., D, E, 1) = B⁻¹ ν̃ᵀ (β∘q)
-    factor = (v.squeeze(-1) * inv_ell).transpose(-1, -2)  # (..., E, D)
+    v = torch.matmul(beta_q[..., None, :], t_b)  # (..., D, 1, E) = (β∘q)ᵀ ν̃ B⁻¹
+    factor = (v.squeeze(-2) * inv_ell).transpose(-1, -2)  # (..., E, D)
 
     # Step 2: second moments for the pairs a <= b.
-    chol_r = torch.linalg.cholesky(cov[..., None, :, :] * c.scale_r + eye)  # (..., P, E, E)
-    log_det_r = 2.0 * chol_r.diagonal(dim1=-2, dim2=-1).log().sum(-1)  # (..., P)
-    T = (eye - torch.cholesky_inverse(chol_r)) * c.inv_scale_r  # (..., P, E, E) = R⁻¹S
+    inv_r, log_det_r = spd_inverse_logdet(cov[..., None, :, :] * c.scale_r + eye)  # (..., P, E, E)
+    T = (eye - inv_r) * c.inv_scale_r  # (..., P, E, E) = R⁻¹S
     nu_sq = nu.square()  # (..., n, E)
     a_vec = nu[..., None, :, :] * c.lam_a[..., :, None, :]  # (..., P, n, E)
     b_vec = nu[..., None, :, :] * c.lam_b[..., :, None, :]
