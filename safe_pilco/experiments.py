@@ -201,11 +201,23 @@ BUILTIN: dict[str, dict[str, Any]] = {
     "unicycle": {
         "name": "unicycle",
         "env": "SafePilco/Unicycle-v0",
+        "env_kwargs": {"terminate_on_fall": False},
         "horizon": 67,
         "random_rollouts": 2,
         "iterations": 15,
+        "initial_state": {
+            "mean": [0.0] * 12,
+            "std": [0.02] * 5 + [0.1, 0.1] + [0.02] * 5,
+        },
         "controller": {"type": "linear", "max_action": [10.0, 50.0], "squash": "sat"},
-        "success": {"type": "no_termination"},
+        # Stay upright: saturating cost (width 1 m) of the small-angle displacement of the
+        # turntable centre, d² ≈ (rw + r)² θ² + r² ψf² with rw + r = 1.035 m, r = 0.81 m
+        # (roll θ is state 7, frame pitch ψf state 10).
+        "cost": {
+            "target": [0.0] * 12,
+            "weights": [0.0] * 7 + [1.071, 0.0, 0.0, 0.656, 0.0],
+        },
+        "success": {"type": "final_cost", "steps": 10, "threshold": 0.2},
     },
     "linear-cars": _LINEAR_CARS,
     "linear-cars-unsafe": {

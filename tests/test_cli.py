@@ -42,3 +42,22 @@ def test_demo_learns_something() -> None:
     assert learned.predicted_cost is not None
     # The learned controller drives the mass towards the target: it ends nearer than the start.
     assert abs(learned.final_position - 1.0) < abs(-1.0 - 1.0)
+
+
+def test_list_shows_every_builtin_experiment(capsys: pytest.CaptureFixture[str]) -> None:
+    from safe_pilco.experiments import list_experiments
+
+    assert main(["list"]) == 0
+    out = capsys.readouterr().out
+    for name in list_experiments():
+        assert name in out
+
+
+def test_run_help_and_config_errors(capsys: pytest.CaptureFixture[str], tmp_path) -> None:
+    with pytest.raises(SystemExit):
+        main(["run", "--help"])
+    assert "--set" in capsys.readouterr().out
+    assert main(["run", "mountain-car", "--out", str(tmp_path / "r"), "--set", "horizon=0"]) == 2
+    assert "horizon" in capsys.readouterr().err
+    assert main(["resume", str(tmp_path / "nothing-here")]) == 2
+    assert "not a run directory" in capsys.readouterr().err
