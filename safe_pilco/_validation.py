@@ -97,7 +97,8 @@ def check_covariance(cov: Tensor, name: str, *, rtol: float = 1e-8) -> None:
         )
     eig = torch.linalg.eigvalsh(0.5 * (cov + cov.transpose(-1, -2)))
     tol = max(rtol, 10 * torch.finfo(cov.dtype).eps)
-    if bool((eig[..., 0] < -tol * eig.abs().amax(-1).clamp_min(1.0)).any()):
+    scale = eig.abs().amax(-1).clamp_min(torch.finfo(cov.dtype).tiny)
+    if bool((eig[..., 0] < -tol * scale).any()):
         raise ValueError(
             f"{name}: covariance of shape {tuple(cov.shape)} is not positive semi-definite "
             f"(smallest eigenvalue {float(eig[..., 0].min()):.3g})"

@@ -223,7 +223,8 @@ class CostSum(Cost):
                 Wjk = Wj + Wk
                 # Complete the square: the exponent is -½ (x - t)ᵀ Wjk (x - t) - ½ κ.
                 rhs = Wj @ tj + Wk @ tk
-                t = torch.linalg.lstsq(Wjk, rhs[:, None]).solution[:, 0]
+                # gelsd (SVD): rank-deficient W is common (a cost on some coordinates only).
+                t = torch.linalg.lstsq(Wjk, rhs[:, None], driver="gelsd").solution[:, 0]
                 kappa = tj @ Wj @ tj + tk @ Wk @ tk - t @ Wjk @ t
                 e_jk = torch.exp(-0.5 * kappa) * expected_exp_quadratic(mean, cov, t, Wjk)
                 var_c = var_c + self.weights[j] * self.weights[k] * (e_jk - e_means[j] * e_means[k])

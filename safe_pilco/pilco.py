@@ -166,6 +166,12 @@ class PILCO:
                 f"input_dim={model.input_dim}, output_dim={model.output_dim}"
             )
         self.features = features
+        ctrl_dtype = next(controller.parameters()).dtype
+        if ctrl_dtype != model.X.dtype:
+            raise ValueError(
+                f"controller: parameters are {ctrl_dtype} but the model's data are "
+                f"{model.X.dtype}; expected the same dtype"
+            )
         if cost.state_dim != D:
             raise ValueError(f"cost: expected state_dim {D}, got {cost.state_dim}")
         if int(horizon) != horizon or horizon < 1:

@@ -413,23 +413,46 @@ class MGPR(nn.Module):
                 tolerance_change=1e-12,
             )
 
+            last_finite = [p.detach().clone() for p in params]
+
+            def objective(params: list[Tensor] = params) -> Tensor:
+                obj = -self._log_evidence(*params)
+                return obj + self._curb(*params, log_x_std) if curb else obj
+
             def closure(
-                params: list[Tensor] = params, optimizer: torch.optim.LBFGS = optimizer
+                params: list[Tensor] = params,
+                optimizer: torch.optim.LBFGS = optimizer,
+                last_finite: list[Tensor] = last_finite,
             ) -> Tensor:
                 optimizer.zero_grad()
-                obj = -self._log_evidence(*params)
-                if curb:
-                    obj = obj + self._curb(*params, log_x_std)
-                total = obj.sum()
-                total.backward()
-                return total
+                try:
+                    total = objective(params).sum()
+                except NumericalError:
+                    total = None
+                if total is not None and bool(torch.isfinite(total)):
+                    total.backward()
+                    if all(bool(torch.isfinite(p.grad).all()) for p in params):
+                        for keep, p in zip(last_finite, params, strict=True):
+                            keep.copy_(p.detach())
+                        return total.detach()
+                # A trial point of the line search overflowed: report an infinite value with
+                # a zero gradient so that the search backs off.
+                for p in params:
+                    p.grad = torch.zeros_like(p)
+                return torch.tensor(math.inf, dtype=X.dtype)
 
             try:
                 optimizer.step(closure)
                 with torch.no_grad():
-                    obj = -self._log_evidence(*params)
-                    if curb:
-                        obj = obj + self._curb(*params, log_x_std)
+                    try:
+                        obj = objective()
+                    except NumericalError:
+                        obj = torch.full((self.output_dim,), math.inf, dtype=X.dtype)
+                    if not bool(torch.isfinite(obj).all()):
+                        for keep, p in zip(last_finite, params, strict=True):
+                            p.copy_(keep)
+                        messages.append(f"restart {r}: rolled back to the last finite point")
+                        obj = objective()
             except (NumericalError, RuntimeError) as exc:
                 messages.append(f"restart {r} failed: {exc}")
                 obj = torch.full((self.output_dim,), math.inf, dtype=X.dtype, device=X.device)

@@ -35,6 +35,12 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from . import fused as _fused
+
+#: Use the fused C++ CPU kernel (:mod:`safe_pilco.moments.fused`) for :func:`exp_bilinear_sum` on
+#: CPU tensors where it can be built; ``False`` forces the pure-torch path (the reference).
+USE_FUSED = True
+
 #: Upper bound on the bytes of one ``(..., P, rows, n)`` block of ``Q`` in :class:`_ExpBilinearSum`.
 BLOCK_BYTES = 8 * 2**20
 
@@ -52,62 +58,21 @@ class _ExpBilinearSum(torch.autograd.Function):
     only the pairs with an ``M`` (the diagonal pairs of a GP model, ``M = (K + σ²I)⁻¹``) need one.
     Because ``y_p`` is a scalar, all these are accumulated in the forward pass, block by block of
     rows (each only when its input requires a gradient), and merely scaled in the backward pass:
-    the exponentials are evaluated once. ``M`` is a constant (no gradient).
+    the exponentials are evaluated once. ``M`` is a constant (no gradient). On CPU the pass is
+    done by the fused C++ kernel when :data:`USE_FUSED` and it is available, else by
+    :func:`_exp_bilinear_forward_torch`.
     """
 
     @staticmethod
     def forward(ctx, U, V, s, beta_a, beta_b, M):  # type: ignore[override]
-        L, P, n, k = U.shape
-        m = V.shape[-2]
-        pd = 0 if M is None else M.shape[-3]
         need_u, need_v, need_s, need_ba, need_bb, _ = ctx.needs_input_grad
-        y = U.new_zeros(L, P)
-        jac_u = U.new_empty(L, P, n, k) if need_u else None
-        jac_v = U.new_zeros(L, P, m, k) if need_v else None
-        jac_ba = U.new_empty(L, P, n) if need_ba else None
-        q_t_beta_a = U.new_zeros(L, P, m)  # Qᵀ β_a
-        col_sum_m = U.new_zeros(L, pd, m)  # (M ∘ Q)ᵀ 1
-        rows = max(1, min(n, BLOCK_BYTES // max(1, L * P * m * U.element_size())))
-        # exponent = [U, 1] · [V, s]; the rank-one weights ride on [β_b V, β_b].
-        Vst = torch.cat([V, s[..., None]], dim=-1).transpose(-1, -2)
-        ones = U.new_ones(L, P, n, 1)
-        Us = torch.cat([U, ones], dim=-1)
-        Vb = torch.cat([V * beta_b[..., None], beta_b[..., None]], dim=-1)  # (L, P, m, k + 1)
-        for start in range(0, n, rows):
-            stop = min(n, start + rows)
-            q = torch.matmul(Us[:, :, start:stop], Vst).exp_()  # (L, P, rows, m)
-            ba = beta_a[:, :, start:stop]
-            t = torch.matmul(q, Vb)  # (L, P, rows, k + 1): [Q β_b V, Q β_b]
-            y += (t[..., k] * ba).sum(-1)
-            if jac_u is not None:
-                jac_u[:, :, start:stop] = t[..., :k] * ba[..., None]
-            if jac_ba is not None:
-                jac_ba[:, :, start:stop] = t[..., k]
-            u_blk = U[:, :, start:stop]
-            if jac_v is not None:
-                ua = torch.cat([u_blk * ba[..., None], ba[..., None]], dim=-1)
-                tv = torch.matmul(q.transpose(-1, -2), ua)  # (L, P, m, k + 1)
-                jac_v += tv[..., :k] * beta_b[..., None]
-                q_t_beta_a += tv[..., k]
-            else:
-                q_t_beta_a += torch.matmul(ba[..., None, :], q)[..., 0, :]
-            if pd:
-                g = q[:, :pd].mul_(M[..., start:stop, :])  # M ∘ Q (q's first pairs are reused)
-                col_sum_m += g.sum(-2)
-                if jac_u is not None:
-                    jac_u[:, :pd, start:stop] -= torch.matmul(g, V[:, :pd])
-                if jac_v is not None:
-                    jac_v[:, :pd] -= torch.matmul(g.transpose(-1, -2), u_blk[:, :pd])
-        y[:, :pd] -= col_sum_m.sum(-1)
-        col_sum = q_t_beta_a * beta_b
-        col_sum[:, :pd] -= col_sum_m
-        ctx.save_for_backward(
-            jac_u,
-            jac_v,
-            col_sum if need_s else None,
-            jac_ba,
-            q_t_beta_a if need_bb else None,
-        )
+        needs = (need_u, need_v, need_s, need_ba, need_bb)
+        if USE_FUSED and _fused.supports(U, V, s, beta_a, beta_b, M) and _fused.fused_available():
+            out = _fused.exp_bilinear_forward(U, V, s, beta_a, beta_b, M, *needs)
+        else:
+            out = _exp_bilinear_forward_torch(U, V, s, beta_a, beta_b, M, *needs)
+        y, jac_u, jac_v, col_sum, jac_ba, q_t_beta_a = out
+        ctx.save_for_backward(jac_u, jac_v, col_sum, jac_ba, q_t_beta_a)
         return y
 
     @staticmethod
@@ -124,6 +89,79 @@ class _ExpBilinearSum(torch.autograd.Function):
             None if jac_bb is None else jac_bb * g2,
             None,
         )
+
+
+def _exp_bilinear_forward_torch(
+    U: Tensor,
+    V: Tensor,
+    s: Tensor,
+    beta_a: Tensor,
+    beta_b: Tensor,
+    M: Tensor | None,
+    need_u: bool,
+    need_v: bool,
+    need_s: bool,
+    need_ba: bool,
+    need_bb: bool,
+) -> tuple[Tensor, Tensor | None, Tensor | None, Tensor | None, Tensor | None, Tensor | None]:
+    """Pure-torch forward of :class:`_ExpBilinearSum` (the reference for the fused kernel).
+
+    Shapes as there; returns ``(y, jac_u, jac_v, col_sum, jac_ba, q_t_beta_a)`` (``(L, P)``,
+    ``∂y/∂U: (L, P, n, k)``, ``∂y/∂V: (L, P, m, k)``, ``∂y/∂s: (L, P, m)``, ``∂y/∂β_a: (L, P, n)``,
+    ``∂y/∂β_b: (L, P, m)``), each Jacobian ``None`` unless its ``need_*`` flag is set. Rows are
+    processed in blocks of at most :data:`BLOCK_BYTES` of ``Q``.
+    """
+    L, P, n, k = U.shape
+    m = V.shape[-2]
+    pd = 0 if M is None else M.shape[-3]
+    y = U.new_zeros(L, P)
+    jac_u = U.new_empty(L, P, n, k) if need_u else None
+    jac_v = U.new_zeros(L, P, m, k) if need_v else None
+    jac_ba = U.new_empty(L, P, n) if need_ba else None
+    q_t_beta_a = U.new_zeros(L, P, m)  # Qᵀ β_a
+    col_sum_m = U.new_zeros(L, pd, m)  # (M ∘ Q)ᵀ 1
+    rows = max(1, min(n, BLOCK_BYTES // max(1, L * P * m * U.element_size())))
+    # exponent = [U, 1] · [V, s]; the rank-one weights ride on [β_b V, β_b].
+    Vst = torch.cat([V, s[..., None]], dim=-1).transpose(-1, -2)
+    ones = U.new_ones(L, P, n, 1)
+    Us = torch.cat([U, ones], dim=-1)
+    Vb = torch.cat([V * beta_b[..., None], beta_b[..., None]], dim=-1)  # (L, P, m, k + 1)
+    for start in range(0, n, rows):
+        stop = min(n, start + rows)
+        q = torch.matmul(Us[:, :, start:stop], Vst).exp_()  # (L, P, rows, m)
+        ba = beta_a[:, :, start:stop]
+        t = torch.matmul(q, Vb)  # (L, P, rows, k + 1): [Q β_b V, Q β_b]
+        y += (t[..., k] * ba).sum(-1)
+        if jac_u is not None:
+            jac_u[:, :, start:stop] = t[..., :k] * ba[..., None]
+        if jac_ba is not None:
+            jac_ba[:, :, start:stop] = t[..., k]
+        u_blk = U[:, :, start:stop]
+        if jac_v is not None:
+            ua = torch.cat([u_blk * ba[..., None], ba[..., None]], dim=-1)
+            tv = torch.matmul(q.transpose(-1, -2), ua)  # (L, P, m, k + 1)
+            jac_v += tv[..., :k] * beta_b[..., None]
+            q_t_beta_a += tv[..., k]
+        else:
+            q_t_beta_a += torch.matmul(ba[..., None, :], q)[..., 0, :]
+        if pd:
+            g = q[:, :pd].mul_(M[..., start:stop, :])  # M ∘ Q (q's first pairs are reused)
+            col_sum_m += g.sum(-2)
+            if jac_u is not None:
+                jac_u[:, :pd, start:stop] -= torch.matmul(g, V[:, :pd])
+            if jac_v is not None:
+                jac_v[:, :pd] -= torch.matmul(g.transpose(-1, -2), u_blk[:, :pd])
+    y[:, :pd] -= col_sum_m.sum(-1)
+    col_sum = q_t_beta_a * beta_b
+    col_sum[:, :pd] -= col_sum_m
+    return (
+        y,
+        jac_u,
+        jac_v,
+        col_sum if need_s else None,
+        jac_ba,
+        q_t_beta_a if need_bb else None,
+    )
 
 
 def exp_bilinear_sum(
@@ -394,8 +432,9 @@ def se_ard_kernel(
     ``inv_lengthscales: (..., D, E)`` (``1/ℓ``), ``log_signal_variance: (..., D)``;
     returns ``(..., D, n, m)``.
     """
-    a = x1[..., None, :, :] * inv_lengthscales[..., :, None, :]  # (..., D, n, E)
-    b = x2[..., None, :, :] * inv_lengthscales[..., :, None, :]  # (..., D, m, E)
+    centre = x2.mean(-2, keepdim=True).detach()  # translation invariance: expand near the data
+    a = (x1 - centre)[..., None, :, :] * inv_lengthscales[..., :, None, :]  # (..., D, n, E)
+    b = (x2 - centre)[..., None, :, :] * inv_lengthscales[..., :, None, :]  # (..., D, m, E)
     sq = (
         a.square().sum(-1)[..., :, None]
         + b.square().sum(-1)[..., None, :]

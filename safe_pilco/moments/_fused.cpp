@@ -1,0 +1,356 @@
+// Fused CPU kernel of safe_pilco.moments.se._ExpBilinearSum's forward pass.
+//
+// For each pair (l, p) of the flattened inputs
+//   U: (L, P, n, k), V: (L, P, m, k), s: (L, P, m), beta_a: (L, P, n), beta_b: (L, P, m),
+//   M: (Pd, n, m) or (L, Pd, n, m) (applies to the pairs p < Pd) or an empty tensor,
+// with Q[i, j] = exp(U[i] . V[j] + s[j]) and G = (beta_a beta_b^T - M) o Q, it computes
+//   y = sum_ij G[i, j]                     (L, P)
+//   jac_u = dy/dU = G V                    (L, P, n, k)   when need_u
+//   jac_v = dy/dV = G^T U                  (L, P, m, k)   when need_v
+//   col_sum = dy/ds = G^T 1                (L, P, m)      when need_s
+//   jac_ba = dy/dbeta_a = Q beta_b         (L, P, n)      when need_ba
+//   q_t_beta_a = dy/dbeta_b = Q^T beta_a   (L, P, m)      when need_bb
+// (the ones not needed are returned as empty tensors), never storing an (n, m) block: each row i
+// is processed in column chunks that stay in L1 (exponent, exp, then every accumulation).
+//
+// Work split: the L * P * n rows, in (pair, row) order, are cut into one contiguous range per
+// thread (at::parallel_for, so torch.get_num_threads() is respected). A pair wholly inside a range
+// accumulates its column sums straight into the outputs; a pair cut between ranges accumulates
+// into per-range buffers that are added up after the parallel section.
+//
+// Build flags (see fused.py): -O3 -fno-math-errno -fno-trapping-math -fassociative-math
+// -fno-signed-zeros (vectorised reductions and exp; no -ffast-math, which would assume finite
+// values and, linked into a shared library by gcc < 13, set flush-to-zero for the whole process),
+// plus -mavx2 -mfma when the CPU has them.
+
+#include <torch/extension.h>
+
+#include <ATen/Parallel.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <tuple>
+#include <vector>
+
+#if defined(__x86_64__) && defined(__GLIBC__) && !defined(SAFE_PILCO_NO_LIBMVEC)
+// glibc's math.h only declares its vector variants (libmvec: _ZGVdN4v_exp, ...) under
+// -ffast-math; declaring them here lets gcc vectorise the exp loops with finite-math left off.
+extern "C" __attribute__((simd("notinbranch"))) double exp(double) noexcept;
+extern "C" __attribute__((simd("notinbranch"))) float expf(float) noexcept;
+#endif
+
+namespace {
+
+// Columns per chunk: the exponent/exp buffers and the chunk of V^T stay in L1.
+constexpr int64_t kChunk = 256;
+
+template <typename scalar_t>
+struct PairData {
+  const scalar_t* u;   // (n, k)
+  const scalar_t* vt;  // (k, m) V transposed
+  const scalar_t* s;   // (m,)
+  const scalar_t* ba;  // (n,)
+  const scalar_t* bb;  // (m,)
+  const scalar_t* M;   // (n, m) or nullptr
+  scalar_t* jac_u;     // (n, k) or nullptr
+  scalar_t* jac_ba;    // (n,) or nullptr
+};
+
+// Column accumulators of one pair (each nullptr when not needed).
+template <typename scalar_t>
+struct ColumnAcc {
+  scalar_t* col;  // (m,) sum_i G[i, j]
+  scalar_t* qtb;  // (m,) sum_i beta_a[i] Q[i, j]
+  scalar_t* jvt;  // (k, m) sum_i G[i, j] U[i, :] (transposed)
+};
+
+// Rows [r0, r1) of one pair; returns their contribution to y. K > 0: k known at compile time
+// (register accumulation over k, vectorised over j); K == 0: any k.
+template <typename scalar_t, int K>
+scalar_t process_rows(const PairData<scalar_t>& d, const ColumnAcc<scalar_t>& acc, int64_t k,
+                      int64_t m, int64_t r0, int64_t r1) {
+  constexpr int kMaxK = K > 0 ? K : 1;
+  alignas(64) scalar_t e[kChunk];
+  alignas(64) scalar_t g[kChunk];
+  const int64_t kk = K > 0 ? K : k;
+  const scalar_t* __restrict vt = d.vt;
+  scalar_t y = 0;
+  std::vector<scalar_t> ju_dyn(K > 0 ? 0 : k);
+  for (int64_t i = r0; i < r1; ++i) {
+    const scalar_t* __restrict ui = d.u + i * kk;
+    const scalar_t bai = d.ba[i];
+    const scalar_t* __restrict Mi = d.M ? d.M + i * m : nullptr;
+    scalar_t ju_fix[kMaxK] = {};
+    scalar_t* ju = K > 0 ? ju_fix : ju_dyn.data();
+    if (K == 0) std::fill(ju_dyn.begin(), ju_dyn.end(), scalar_t(0));
+    scalar_t jba = 0;
+    scalar_t yi = 0;
+    for (int64_t j0 = 0; j0 < m; j0 += kChunk) {
+      const int64_t len = std::min(kChunk, m - j0);
+      const scalar_t* __restrict sj = d.s + j0;
+      const scalar_t* __restrict bbj = d.bb + j0;
+      // Exponent U[i] . V[j] + s[j].
+      if constexpr (K > 0) {
+        scalar_t uc[K];
+        for (int c = 0; c < K; ++c) uc[c] = ui[c];
+        for (int64_t j = 0; j < len; ++j) {
+          scalar_t a = sj[j];
+#pragma GCC unroll 16
+          for (int c = 0; c < K; ++c) a += uc[c] * vt[c * m + j0 + j];
+          e[j] = a;
+        }
+      } else {
+        for (int64_t j = 0; j < len; ++j) e[j] = sj[j];
+        for (int64_t c = 0; c < kk; ++c) {
+          const scalar_t u = ui[c];
+          const scalar_t* __restrict v = vt + c * m + j0;
+          for (int64_t j = 0; j < len; ++j) e[j] += u * v[j];
+        }
+      }
+      for (int64_t j = 0; j < len; ++j) e[j] = std::exp(e[j]);  // Q[i, j0 + j]
+      // G = (beta_a beta_b - M) o Q and its row sum.
+      if (Mi) {
+        const scalar_t* __restrict mj = Mi + j0;
+        for (int64_t j = 0; j < len; ++j) {
+          const scalar_t gj = (bai * bbj[j] - mj[j]) * e[j];
+          g[j] = gj;
+          yi += gj;
+        }
+      } else {
+        for (int64_t j = 0; j < len; ++j) {
+          const scalar_t gj = bai * bbj[j] * e[j];
+          g[j] = gj;
+          yi += gj;
+        }
+      }
+      if (d.jac_ba) {
+        for (int64_t j = 0; j < len; ++j) jba += e[j] * bbj[j];
+      }
+      if (acc.qtb) {
+        scalar_t* __restrict q = acc.qtb + j0;
+        for (int64_t j = 0; j < len; ++j) q[j] += bai * e[j];
+      }
+      if (acc.col) {
+        scalar_t* __restrict cs = acc.col + j0;
+        for (int64_t j = 0; j < len; ++j) cs[j] += g[j];
+      }
+      if (d.jac_u) {
+        if constexpr (K > 0) {
+          scalar_t a[K] = {};
+          for (int64_t j = 0; j < len; ++j) {
+            const scalar_t gj = g[j];
+#pragma GCC unroll 16
+            for (int c = 0; c < K; ++c) a[c] += gj * vt[c * m + j0 + j];
+          }
+          for (int c = 0; c < K; ++c) ju[c] += a[c];
+        } else {
+          for (int64_t c = 0; c < kk; ++c) {
+            const scalar_t* __restrict v = vt + c * m + j0;
+            scalar_t a = 0;
+            for (int64_t j = 0; j < len; ++j) a += g[j] * v[j];
+            ju[c] += a;
+          }
+        }
+      }
+      if (acc.jvt) {
+        for (int64_t c = 0; c < kk; ++c) {
+          const scalar_t u = ui[c];
+          scalar_t* __restrict jv = acc.jvt + c * m + j0;
+          for (int64_t j = 0; j < len; ++j) jv[j] += g[j] * u;
+        }
+      }
+    }
+    y += yi;
+    if (d.jac_u) {
+      for (int64_t c = 0; c < kk; ++c) d.jac_u[i * kk + c] = ju[c];
+    }
+    if (d.jac_ba) d.jac_ba[i] = jba;
+  }
+  return y;
+}
+
+template <typename scalar_t>
+using RowFn = scalar_t (*)(const PairData<scalar_t>&, const ColumnAcc<scalar_t>&, int64_t,
+                           int64_t, int64_t, int64_t);
+
+template <typename scalar_t>
+RowFn<scalar_t> select_row_fn(int64_t k) {
+  switch (k) {
+    case 1: return &process_rows<scalar_t, 1>;
+    case 2: return &process_rows<scalar_t, 2>;
+    case 3: return &process_rows<scalar_t, 3>;
+    case 4: return &process_rows<scalar_t, 4>;
+    case 5: return &process_rows<scalar_t, 5>;
+    case 6: return &process_rows<scalar_t, 6>;
+    case 7: return &process_rows<scalar_t, 7>;
+    case 8: return &process_rows<scalar_t, 8>;
+    case 9: return &process_rows<scalar_t, 9>;
+    case 10: return &process_rows<scalar_t, 10>;
+    case 11: return &process_rows<scalar_t, 11>;
+    case 12: return &process_rows<scalar_t, 12>;
+    default: return &process_rows<scalar_t, 0>;
+  }
+}
+
+template <typename scalar_t>
+void run_kernel(const at::Tensor& U, const at::Tensor& Vt, const at::Tensor& s,
+                const at::Tensor& beta_a, const at::Tensor& beta_b, const at::Tensor& M,
+                int64_t pd, bool m_batched, at::Tensor& y, at::Tensor& jac_u, at::Tensor& jvt,
+                at::Tensor& col_sum, at::Tensor& jac_ba, at::Tensor& qtb) {
+  const int64_t L = U.size(0), P = U.size(1), n = U.size(2), k = U.size(3);
+  const int64_t m = Vt.size(3);
+  const int64_t pairs = L * P;
+  const int64_t rows = pairs * n;
+  const bool need_u = jac_u.defined(), need_v = jvt.defined(), need_s = col_sum.defined();
+  const bool need_ba = jac_ba.defined(), need_bb = qtb.defined();
+  const int64_t col_width = (need_s ? m : 0) + (need_bb ? m : 0) + (need_v ? k * m : 0);
+
+  const scalar_t* pu = U.data_ptr<scalar_t>();
+  const scalar_t* pvt = Vt.data_ptr<scalar_t>();
+  const scalar_t* ps = s.data_ptr<scalar_t>();
+  const scalar_t* pba = beta_a.data_ptr<scalar_t>();
+  const scalar_t* pbb = beta_b.data_ptr<scalar_t>();
+  const scalar_t* pM = pd > 0 ? M.data_ptr<scalar_t>() : nullptr;
+  scalar_t* py = y.data_ptr<scalar_t>();
+  scalar_t* pju = need_u ? jac_u.data_ptr<scalar_t>() : nullptr;
+  scalar_t* pjvt = need_v ? jvt.data_ptr<scalar_t>() : nullptr;
+  scalar_t* pcol = need_s ? col_sum.data_ptr<scalar_t>() : nullptr;
+  scalar_t* pjba = need_ba ? jac_ba.data_ptr<scalar_t>() : nullptr;
+  scalar_t* pqtb = need_bb ? qtb.data_ptr<scalar_t>() : nullptr;
+  const RowFn<scalar_t> row_fn = select_row_fn<scalar_t>(k);
+
+  // One contiguous range of rows per thread; at most two cut pairs (first, last) per range.
+  const int64_t min_rows = 8;
+  const int64_t ranges = std::max<int64_t>(
+      1, std::min<int64_t>(at::get_num_threads(), (rows + min_rows - 1) / min_rows));
+  std::vector<scalar_t> part_cols(ranges * 2 * col_width, scalar_t(0));
+  std::vector<scalar_t> part_y(ranges * 2, scalar_t(0));
+  std::vector<int64_t> part_pair(ranges * 2, -1);
+
+  auto pair_data = [&](int64_t pr) {
+    const int64_t l = pr / P, p = pr % P;
+    PairData<scalar_t> d;
+    d.u = pu + pr * n * k;
+    d.vt = pvt + pr * k * m;
+    d.s = ps + pr * m;
+    d.ba = pba + pr * n;
+    d.bb = pbb + pr * m;
+    d.M = nullptr;
+    if (p < pd) d.M = pM + ((m_batched ? l * pd : 0) + p) * n * m;
+    d.jac_u = need_u ? pju + pr * n * k : nullptr;
+    d.jac_ba = need_ba ? pjba + pr * n : nullptr;
+    return d;
+  };
+
+  at::parallel_for(0, ranges, 1, [&](int64_t b, int64_t e) {
+    for (int64_t t = b; t < e; ++t) {
+      const int64_t start = rows * t / ranges, stop = rows * (t + 1) / ranges;
+      if (start >= stop) continue;
+      for (int64_t pr = start / n; pr * n < stop; ++pr) {
+        const int64_t r0 = std::max(start, pr * n) - pr * n;
+        const int64_t r1 = std::min(stop, (pr + 1) * n) - pr * n;
+        const PairData<scalar_t> d = pair_data(pr);
+        ColumnAcc<scalar_t> acc{nullptr, nullptr, nullptr};
+        if (r0 == 0 && r1 == n) {  // whole pair in this range: accumulate in place
+          acc.col = need_s ? pcol + pr * m : nullptr;
+          acc.qtb = need_bb ? pqtb + pr * m : nullptr;
+          acc.jvt = need_v ? pjvt + pr * k * m : nullptr;
+          py[pr] = row_fn(d, acc, k, m, r0, r1);
+        } else {  // cut pair: slot 0 if it is this range's first pair, else slot 1
+          const int64_t slot = 2 * t + (pr == start / n ? 0 : 1);
+          scalar_t* buf = part_cols.data() + slot * col_width;
+          if (need_s) { acc.col = buf; buf += m; }
+          if (need_bb) { acc.qtb = buf; buf += m; }
+          if (need_v) acc.jvt = buf;
+          part_pair[slot] = pr;
+          part_y[slot] = row_fn(d, acc, k, m, r0, r1);
+        }
+      }
+    }
+  });
+
+  for (int64_t slot = 0; slot < 2 * ranges; ++slot) {
+    const int64_t pr = part_pair[slot];
+    if (pr < 0) continue;
+    py[pr] += part_y[slot];
+    const scalar_t* buf = part_cols.data() + slot * col_width;
+    auto add = [&](scalar_t* out, int64_t len) {
+      for (int64_t j = 0; j < len; ++j) out[j] += buf[j];
+      buf += len;
+    };
+    if (need_s) add(pcol + pr * m, m);
+    if (need_bb) add(pqtb + pr * m, m);
+    if (need_v) add(pjvt + pr * k * m, k * m);
+  }
+}
+
+}  // namespace
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor>
+exp_bilinear_forward(const at::Tensor& U_in, const at::Tensor& V_in, const at::Tensor& s_in,
+                     const at::Tensor& ba_in, const at::Tensor& bb_in, const at::Tensor& M_in,
+                     bool need_u, bool need_v, bool need_ba, bool need_bb, bool need_s) {
+  TORCH_CHECK(U_in.dim() == 4, "U must be (L, P, n, k)");
+  const int64_t L = U_in.size(0), P = U_in.size(1), n = U_in.size(2), k = U_in.size(3);
+  TORCH_CHECK(V_in.dim() == 4 && V_in.size(0) == L && V_in.size(1) == P && V_in.size(3) == k,
+              "V must be (L, P, m, k)");
+  const int64_t m = V_in.size(2);
+  TORCH_CHECK(s_in.dim() == 3 && s_in.size(0) == L && s_in.size(1) == P && s_in.size(2) == m,
+              "s must be (L, P, m)");
+  TORCH_CHECK(ba_in.dim() == 3 && ba_in.size(0) == L && ba_in.size(1) == P && ba_in.size(2) == n,
+              "beta_a must be (L, P, n)");
+  TORCH_CHECK(bb_in.dim() == 3 && bb_in.size(0) == L && bb_in.size(1) == P && bb_in.size(2) == m,
+              "beta_b must be (L, P, m)");
+  const auto dtype = U_in.scalar_type();
+  TORCH_CHECK(dtype == at::kDouble || dtype == at::kFloat, "float64 or float32 only");
+  for (const at::Tensor* t : {&V_in, &s_in, &ba_in, &bb_in}) {
+    TORCH_CHECK(t->scalar_type() == dtype, "all inputs must have the same dtype");
+    TORCH_CHECK(t->device().is_cpu(), "CPU tensors only");
+  }
+  TORCH_CHECK(U_in.device().is_cpu(), "CPU tensors only");
+  int64_t pd = 0;
+  bool m_batched = false;
+  at::Tensor M;
+  if (M_in.defined() && M_in.numel() > 0) {
+    TORCH_CHECK(M_in.scalar_type() == dtype && M_in.device().is_cpu(), "M: dtype/device");
+    TORCH_CHECK((M_in.dim() == 3 || (M_in.dim() == 4 && M_in.size(0) == L)) &&
+                    M_in.size(-2) == n && M_in.size(-1) == m && M_in.size(-3) <= P,
+                "M must be (Pd, n, m) or (L, Pd, n, m) with Pd <= P");
+    pd = M_in.size(-3);
+    m_batched = M_in.dim() == 4;
+    M = M_in.contiguous();
+  }
+  const at::Tensor U = U_in.contiguous();
+  const at::Tensor Vt = V_in.transpose(-1, -2).contiguous();  // (L, P, k, m)
+  const at::Tensor s = s_in.contiguous();
+  const at::Tensor ba = ba_in.contiguous();
+  const at::Tensor bb = bb_in.contiguous();
+  const auto opts = U.options();
+  at::Tensor y = at::zeros({L, P}, opts);
+  at::Tensor jac_u = need_u ? at::empty({L, P, n, k}, opts) : at::Tensor();
+  at::Tensor jvt = need_v ? at::zeros({L, P, k, m}, opts) : at::Tensor();
+  at::Tensor col_sum = need_s ? at::zeros({L, P, m}, opts) : at::Tensor();
+  at::Tensor jac_ba = need_ba ? at::empty({L, P, n}, opts) : at::Tensor();
+  at::Tensor qtb = need_bb ? at::zeros({L, P, m}, opts) : at::Tensor();
+  if (L * P * n * m > 0) {
+    AT_DISPATCH_FLOATING_TYPES(dtype, "exp_bilinear_forward", [&] {
+      run_kernel<scalar_t>(U, Vt, s, ba, bb, M, pd, m_batched, y, jac_u, jvt, col_sum, jac_ba,
+                           qtb);
+    });
+  } else {
+    if (need_u) jac_u.zero_();
+    if (need_ba) jac_ba.zero_();
+  }
+  at::Tensor jac_v = need_v ? jvt.transpose(-1, -2).contiguous() : at::empty({0}, opts);
+  auto or_empty = [&](const at::Tensor& t) { return t.defined() ? t : at::empty({0}, opts); };
+  return {y, or_empty(jac_u), jac_v, or_empty(col_sum), or_empty(jac_ba), or_empty(qtb)};
+}
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.doc() = "Fused CPU forward pass of safe_pilco.moments.se._ExpBilinearSum";
+  m.def("exp_bilinear_forward", &exp_bilinear_forward, "Fused exp-bilinear forward", py::arg("U"),
+        py::arg("V"), py::arg("s"), py::arg("beta_a"), py::arg("beta_b"), py::arg("M"),
+        py::arg("need_u"), py::arg("need_v"), py::arg("need_ba"), py::arg("need_bb"),
+        py::arg("need_s"), py::call_guard<py::gil_scoped_release>());
+}

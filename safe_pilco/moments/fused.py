@@ -1,0 +1,224 @@
+"""The fused C++ CPU kernel of :func:`safe_pilco.moments.se.exp_bilinear_sum` (optional).
+
+``_fused.cpp`` (beside this file) computes the forward pass of ``_ExpBilinearSum`` and all its
+vector-Jacobian ingredients in one pass over the rows, without the ``(rows, m)`` blocks of the
+pure-torch path. It is compiled with :func:`torch.utils.cpp_extension.load` on first use and
+cached on disk (in torch's extensions folder, ``$TORCH_EXTENSIONS_DIR`` or
+``~/.cache/torch_extensions``, or under ``$SAFE_PILCO_BUILD_DIR`` when set), so later processes
+only import it. Where it cannot be built (no C++ compiler, no ``ninja``, a failed build) or
+``SAFE_PILCO_NO_FUSED=1`` is set, :func:`load_fused` returns ``None`` and the library uses the
+pure-torch path (a warning with the reason is logged once).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import shutil
+import threading
+import time
+from pathlib import Path
+from types import ModuleType
+
+import torch
+from torch import Tensor
+
+__all__ = [
+    "build_seconds",
+    "compile_flags",
+    "exp_bilinear_forward",
+    "fused_available",
+    "load_fused",
+    "supports",
+    "unavailable_reason",
+]
+
+#: Environment variable that disables the fused kernel when set to ``1`` (or ``true``/``yes``).
+ENV_DISABLE = "SAFE_PILCO_NO_FUSED"
+#: Environment variable naming the folder the kernel is built in (a subfolder per build flavour).
+ENV_BUILD_DIR = "SAFE_PILCO_BUILD_DIR"
+
+_SOURCE = Path(__file__).with_name("_fused.cpp")
+_log = logging.getLogger(__name__)
+_lock = threading.Lock()
+_loaded = False
+_module: ModuleType | None = None
+_reason: str | None = None
+_build_seconds: float | None = None
+
+
+def _simd_flags() -> list[str]:
+    """``-mavx2 -mfma`` where torch reports an AVX2 (or AVX-512) x86 CPU, else nothing."""
+    if torch.backends.cpu.get_cpu_capability() in ("AVX2", "AVX512"):
+        return ["-mavx2", "-mfma"]
+    return []
+
+
+def compile_flags() -> list[str]:
+    """Compiler flags of the kernel.
+
+    No ``-march=native`` (a cached build must run on any CPU of its flavour) and no ``-ffast-math``
+    (it assumes finite values and, linked into a shared library by gcc < 13, turns on
+    flush-to-zero for the whole process). The flags below let gcc vectorise the reductions and,
+    with glibc's libmvec, ``exp``.
+    """
+    return [
+        "-O3",
+        "-fno-math-errno",
+        "-fno-trapping-math",
+        "-fassociative-math",
+        "-fno-signed-zeros",
+        *_simd_flags(),
+    ]
+
+
+def _extension_name(flags: list[str]) -> str:
+    """Name of the build: one per flavour (SIMD flags) and source/flag hash."""
+    digest = hashlib.sha256(_SOURCE.read_bytes() + " ".join(flags).encode()).hexdigest()[:10]
+    flavour = "avx2" if "-mavx2" in flags else "base"
+    return f"safe_pilco_fused_{flavour}_{digest}"
+
+
+def _disabled() -> bool:
+    return os.environ.get(ENV_DISABLE, "").strip().lower() in ("1", "true", "yes", "on")
+
+
+def _missing_tool() -> str | None:
+    """Why a build cannot start (no compiler or no ninja), or ``None``."""
+    from torch.utils import cpp_extension
+
+    compiler = os.environ.get("CXX", "c++")
+    if shutil.which(compiler) is None:
+        return f"C++ compiler {compiler!r} not found"
+    if not cpp_extension.is_ninja_available():
+        return "ninja not found (pip install ninja)"
+    return None
+
+
+def _build() -> ModuleType:
+    from torch.utils import cpp_extension
+
+    flags = compile_flags()
+    name = _extension_name(flags)
+    build_dir: str | None = None
+    root = os.environ.get(ENV_BUILD_DIR)
+    if root:
+        build_dir = str(Path(root).expanduser() / name)
+        os.makedirs(build_dir, exist_ok=True)
+    return cpp_extension.load(
+        name=name,
+        sources=[str(_SOURCE)],
+        extra_cflags=flags,
+        build_directory=build_dir,
+        verbose=False,
+    )
+
+
+def load_fused() -> ModuleType | None:
+    """The compiled kernel module (built on the first call, then cached), or ``None``.
+
+    ``None`` when ``SAFE_PILCO_NO_FUSED=1``, when no C++ compiler or ``ninja`` is found, or when
+    the build or import fails; the reason is logged once (see :func:`unavailable_reason`). The
+    outcome is decided once per process.
+    """
+    global _loaded, _module, _reason, _build_seconds
+    if _loaded:
+        return _module
+    with _lock:
+        if _loaded:
+            return _module
+        if _disabled():
+            _reason = f"disabled by {ENV_DISABLE}"
+            _log.info("safe_pilco fused kernel %s; using the pure-torch path", _reason)
+        else:
+            _reason = _missing_tool()
+            if _reason is None:
+                start = time.perf_counter()
+                try:
+                    _module = _build()
+                except Exception as exc:  # a failed build must never break the library
+                    _reason = f"build failed: {type(exc).__name__}: {exc}"
+                _build_seconds = time.perf_counter() - start
+            if _module is None:
+                _log.warning(
+                    "safe_pilco fused CPU kernel unavailable (%s); using the pure-torch path",
+                    _reason,
+                )
+        _loaded = True
+        return _module
+
+
+def fused_available() -> bool:
+    """Whether the fused kernel is (or can be built and) loaded; triggers the build."""
+    return load_fused() is not None
+
+
+def unavailable_reason() -> str | None:
+    """Why :func:`load_fused` returned ``None`` (``None`` if it is loaded or not yet tried)."""
+    return _reason
+
+
+def build_seconds() -> float | None:
+    """Seconds the first :func:`load_fused` of this process spent building or loading."""
+    return _build_seconds
+
+
+def supports(*tensors: Tensor | None) -> bool:
+    """Whether the kernel handles these tensors: CPU, one floating dtype (float32/float64)."""
+    present = [t for t in tensors if t is not None]
+    if not present:
+        return False
+    dtype = present[0].dtype
+    if dtype not in (torch.float32, torch.float64):
+        return False
+    return all(t.device.type == "cpu" and t.dtype == dtype for t in present)
+
+
+def exp_bilinear_forward(
+    U: Tensor,
+    V: Tensor,
+    s: Tensor,
+    beta_a: Tensor,
+    beta_b: Tensor,
+    M: Tensor | None,
+    need_u: bool,
+    need_v: bool,
+    need_s: bool,
+    need_ba: bool,
+    need_bb: bool,
+) -> tuple[Tensor, Tensor | None, Tensor | None, Tensor | None, Tensor | None, Tensor | None]:
+    """Forward pass of ``_ExpBilinearSum`` by the fused kernel (which must be loadable).
+
+    Shapes: ``U: (L, P, n, k)``, ``V: (L, P, m, k)``, ``s: (L, P, m)``, ``beta_a: (L, P, n)``,
+    ``beta_b: (L, P, m)``, ``M: (Pd, n, m)``, ``(L, Pd, n, m)`` or ``None``.
+
+    Returns ``(y, jac_u, jac_v, col_sum, jac_ba, q_t_beta_a)``: ``y: (L, P)``, ``∂y/∂U: (L, P, n,
+    k)``, ``∂y/∂V: (L, P, m, k)``, ``∂y/∂s: (L, P, m)``, ``∂y/∂β_a: (L, P, n)``, ``∂y/∂β_b: (L, P,
+    m)``, each ``None`` unless its ``need_*`` flag is set.
+    """
+    module = load_fused()
+    if module is None:
+        raise RuntimeError(f"fused kernel unavailable: {_reason}")
+    empty = U.new_empty(0)
+    y, jac_u, jac_v, col_sum, jac_ba, q_t_beta_a = module.exp_bilinear_forward(
+        U.contiguous(),
+        V.contiguous(),
+        s.contiguous(),
+        beta_a.contiguous(),
+        beta_b.contiguous(),
+        empty if M is None else M.contiguous(),
+        bool(need_u),
+        bool(need_v),
+        bool(need_ba),
+        bool(need_bb),
+        bool(need_s),
+    )
+    return (
+        y,
+        jac_u if need_u else None,
+        jac_v if need_v else None,
+        col_sum if need_s else None,
+        jac_ba if need_ba else None,
+        q_t_beta_a if need_bb else None,
+    )

@@ -1,0 +1,202 @@
+"""Shared test helpers: seeded Monte-Carlo comparisons, random SPD matrices and toy GP models.
+
+The helpers are exposed as fixtures (the test folders are not packages, so they cannot import a
+helper module). Monte-Carlo tolerances are ``K_SE`` standard errors computed from the samples.
+"""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import pytest
+import torch
+
+from safe_pilco import MGPR
+
+DT = torch.float64
+
+#: Number of Monte-Carlo standard errors allowed (seeded, so a pass/fail is deterministic).
+K_SE = 5.0
+
+
+def _assert_mc_mean(samples: torch.Tensor, expected: torch.Tensor, *, k: float = K_SE) -> None:
+    """``samples: (N, *shape)``; ``expected: shape``. ``|mean - expected| <= k * std / sqrt(N)``."""
+    N = samples.shape[0]
+    est = samples.mean(0)
+    se = samples.std(0) / math.sqrt(N)
+    err = (est - expected).abs()
+    bound = k * se + 1e-12
+    assert bool((err <= bound).all()), (
+        f"MC mean mismatch:\n  estimate {est}\n  expected {expected}\n  |err| {err}\n"
+        f"  bound {bound}"
+    )
+
+
+def _assert_mc_cov(
+    a: torch.Tensor,
+    b: torch.Tensor,
+    expected: torch.Tensor,
+    *,
+    extra: torch.Tensor | None = None,
+    k: float = K_SE,
+) -> None:
+    """Check ``Cov[a, b] (+ E[extra])`` against ``expected: (p, q)``; ``a: (N, p)``, ``b: (N, q)``.
+
+    The per-sample statistic is the centred product ``(a_i - ā)(b_j - b̄)`` (plus ``extra: (N, p,
+    q)`` if given, e.g. a conditional variance); the tolerance is ``k`` times its standard deviation
+    over ``sqrt(N)``.
+    """
+    N = a.shape[0]
+    prod = (a - a.mean(0))[:, :, None] * (b - b.mean(0))[:, None, :]
+    if extra is not None:
+        prod = prod + extra
+    est = prod.mean(0)  # the 1/N bias (Cov/N) is far below the standard error
+    se = prod.std(0) / math.sqrt(N)
+    err = (est - expected).abs()
+    bound = k * se + 1e-12
+    assert bool((err <= bound).all()), (
+        f"MC covariance mismatch:\n  estimate {est}\n  expected {expected}\n  |err| {err}\n"
+        f"  bound {bound}"
+    )
+
+
+def _random_spd(
+    dim: int, gen: torch.Generator, scale: float = 1.0, floor: float = 0.05
+) -> torch.Tensor:
+    A = torch.randn(dim, dim, generator=gen, dtype=DT)
+    return scale * (A @ A.T / dim + floor * torch.eye(dim, dtype=DT))
+
+
+def _sample_gaussian(
+    mean: torch.Tensor, cov: torch.Tensor, N: int, gen: torch.Generator
+) -> torch.Tensor:
+    """``(N, d)`` samples of ``N(mean, cov)``; works for singular ``cov`` (eigen-root)."""
+    eigval, eigvec = torch.linalg.eigh(cov)
+    root = eigvec * eigval.clamp_min(0.0).sqrt()
+    z = torch.randn(N, mean.shape[-1], generator=gen, dtype=mean.dtype)
+    return mean + z @ root.T
+
+
+def _make_mgpr(n: int = 30, E: int = 3, D: int = 2, seed: int = 0, noise: float = 0.01) -> MGPR:
+    """A GP on smooth random data with fixed, distinct hyperparameters per output."""
+    gen = torch.Generator().manual_seed(seed)
+    X = torch.randn(n, E, generator=gen, dtype=DT)
+    proj = torch.randn(E, D, generator=gen, dtype=DT)
+    Y = torch.sin(X @ proj) + 0.1 * torch.randn(n, D, generator=gen, dtype=DT)
+    ell = 0.8 + torch.rand(D, E, generator=gen, dtype=DT)
+    sf2 = 0.5 + torch.rand(D, generator=gen, dtype=DT)
+    sn2 = noise * (1.0 + torch.rand(D, generator=gen, dtype=DT))
+    return MGPR(X, Y, lengthscales=ell, signal_variance=sf2, noise_variance=sn2)
+
+
+@pytest.fixture
+def mc() -> SimpleNamespace:
+    """Monte-Carlo assertion helpers: ``mc.assert_mean``, ``mc.assert_cov``, ``mc.sample``."""
+    return SimpleNamespace(
+        assert_mean=_assert_mc_mean, assert_cov=_assert_mc_cov, sample=_sample_gaussian
+    )
+
+
+@pytest.fixture
+def random_spd():
+    """``random_spd(dim, gen, scale=1.0, floor=0.05)``: a random SPD matrix."""
+    return _random_spd
+
+
+@pytest.fixture
+def make_mgpr():
+    """``make_mgpr(n=30, E=3, D=2, seed=0, noise=0.01)``: a GP with fixed hyperparameters."""
+    return _make_mgpr
+
+
+def _gp0_reference(
+    X: torch.Tensor,
+    Y: torch.Tensor,
+    ell: torch.Tensor,
+    sf2: torch.Tensor,
+    sn2: torch.Tensor,
+    m: torch.Tensor,
+    S: torch.Tensor,
+    *,
+    latent: bool = True,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Naive, loop-based PILCO ``gp0`` from the published formulas (explicit inverses/dets).
+
+    ``X: (n, E)``, ``Y: (n, D)``, ``ell: (D, E)``, ``sf2, sn2: (D,)``, ``m: (E,)``, ``S: (E, E)``.
+    Returns the mean ``(D,)``, covariance ``(D, D)`` (latent f; with ``latent=False`` without
+    the expected posterior variance, as for PILCO's RBF policy) and ``Cov[x, f]: (E, D)``.
+    """
+    n, E = X.shape
+    D = Y.shape[1]
+    eye_e = torch.eye(E, dtype=X.dtype)
+    eye_n = torch.eye(n, dtype=X.dtype)
+
+    def k(a: int, x1: torch.Tensor, x2: torch.Tensor) -> torch.Tensor:
+        d = (x1 - x2) / ell[a]
+        return sf2[a] * torch.exp(-0.5 * (d * d).sum())
+
+    Kinv, beta = [], []
+    for a in range(D):
+        K = torch.stack([torch.stack([k(a, X[i], X[j]) for j in range(n)]) for i in range(n)])
+        Ki = torch.linalg.inv(K + sn2[a] * eye_n)
+        Kinv.append(Ki)
+        beta.append(Ki @ Y[:, a])
+    nu = X - m
+    mean = torch.zeros(D, dtype=X.dtype)
+    cross = torch.zeros(E, D, dtype=X.dtype)
+    for a in range(D):
+        lam = torch.diag(ell[a] ** 2)
+        inv_sl = torch.linalg.inv(S + lam)
+        det = torch.linalg.det(S @ torch.linalg.inv(lam) + eye_e)
+        acc = torch.zeros(E, dtype=X.dtype)
+        for i in range(n):
+            q = sf2[a] * det**-0.5 * torch.exp(-0.5 * nu[i] @ inv_sl @ nu[i])
+            mean[a] = mean[a] + beta[a][i] * q
+            acc = acc + beta[a][i] * q * nu[i]
+        cross[:, a] = S @ inv_sl @ acc
+    second = torch.zeros(D, D, dtype=X.dtype)
+    for a in range(D):
+        for b in range(D):
+            ia = torch.diag(ell[a] ** -2)
+            ib = torch.diag(ell[b] ** -2)
+            R = S @ (ia + ib) + eye_e
+            Rinv = torch.linalg.inv(R)
+            detR = torch.linalg.det(R)
+            Q = torch.zeros(n, n, dtype=X.dtype)
+            for i in range(n):
+                for j in range(n):
+                    z = ia @ nu[i] + ib @ nu[j]
+                    Q[i, j] = (
+                        k(a, X[i], m)
+                        * k(b, X[j], m)
+                        * detR**-0.5
+                        * torch.exp(0.5 * z @ Rinv @ S @ z)
+                    )
+            second[a, b] = beta[a] @ Q @ beta[b]
+            if a == b and latent:
+                second[a, b] = second[a, b] + sf2[a] - torch.trace(Kinv[a] @ Q)
+    cov = second - mean[:, None] * mean[None, :]
+    return mean, cov, cross
+
+
+@pytest.fixture
+def gp0_reference():
+    """Naive PILCO ``gp0``: ``gp0_reference(X, Y, ell, sf2, sn2, m, S, latent=True)``."""
+    return _gp0_reference
+
+
+@pytest.fixture
+def single_thread():
+    """Run a test with one intra-op thread.
+
+    On a small (2-core) shared machine the many tiny tensor ops of the GP/PILCO code are up to
+    ~50x slower with two intra-op threads as soon as another process competes for the cores
+    (thread hand-offs stall). The result does not depend on it; only the run time does.
+    """
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)

@@ -1,0 +1,294 @@
+"""Tests of safe_pilco.pilco: propagation, expected cost and policy search."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from torch import nn
+
+from safe_pilco import (
+    MGPR,
+    PILCO,
+    LinearController,
+    QuadraticCost,
+    RBFController,
+    SaturatingCost,
+    propagate_step,
+)
+
+DT = torch.float64
+pytestmark = pytest.mark.usefixtures("single_thread")
+N_MC = 300_000
+
+
+def _pilco(make_mgpr, controller=None, horizon=4, m0=None, S0=None, *, n=20, seed=0, **kwargs):
+    """D = 2 states, F = 1 action: the model maps [x, u] (E = 3) to Δ (2 outputs)."""
+    model = make_mgpr(n=n, E=3, D=2, seed=seed)
+    if controller is None:
+        controller = LinearController(2, 1, generator=torch.Generator().manual_seed(seed))
+        with torch.no_grad():
+            controller.weight.copy_(torch.tensor([[-0.6, 0.4]], dtype=DT))
+            controller.bias.copy_(torch.tensor([0.2], dtype=DT))
+    cost = SaturatingCost(torch.zeros(2, dtype=DT), torch.tensor([1.0, 2.0], dtype=DT))
+    m0 = torch.tensor([0.3, -0.2], dtype=DT) if m0 is None else m0
+    S0 = torch.tensor([[0.2, 0.05], [0.05, 0.1]], dtype=DT) if S0 is None else S0
+    return PILCO(model, controller, cost, horizon, m0, S0, **kwargs)
+
+
+# --------------------------------------------------------------------------- propagation
+def test_propagate_shapes_and_initial_step(make_mgpr):
+    pilco = _pilco(make_mgpr, horizon=4)
+    means, covs = pilco.propagate()
+    assert means.shape == (5, 2) and covs.shape == (5, 2, 2)
+    torch.testing.assert_close(means[0], pilco.initial_mean, rtol=0, atol=0)
+    torch.testing.assert_close(covs[0], pilco.initial_cov, rtol=0, atol=0)
+    torch.testing.assert_close(covs, covs.transpose(-1, -2), rtol=0, atol=0)
+    assert float(torch.linalg.eigvalsh(covs.detach()).min()) > 0.0
+    short_means, short_covs = pilco.propagate(horizon=2)
+    assert short_means.shape == (3, 2) and short_covs.shape == (3, 2, 2)
+    torch.testing.assert_close(short_means, means[:3], rtol=1e-14, atol=1e-15)
+    torch.testing.assert_close(short_covs, covs[:3], rtol=1e-14, atol=1e-15)
+
+
+def test_propagate_batched_over_initial_distributions_matches_loop(make_mgpr, random_spd):
+    gen = torch.Generator().manual_seed(1)
+    m0 = torch.randn(3, 2, generator=gen, dtype=DT)
+    S0 = torch.stack([random_spd(2, gen, scale=s) for s in (0.05, 0.2, 0.6)])
+    pilco = _pilco(make_mgpr, horizon=3, m0=m0, S0=S0)
+    means, covs = pilco.propagate()
+    assert means.shape == (3, 4, 2) and covs.shape == (3, 4, 2, 2)
+    costs = pilco.expected_cost()
+    assert costs.shape == (3,)
+    for k in range(3):
+        pilco.set_initial_state(m0[k], S0[k])
+        m_k, S_k = pilco.propagate()
+        torch.testing.assert_close(means[k], m_k, rtol=1e-12, atol=1e-13)
+        torch.testing.assert_close(covs[k], S_k, rtol=1e-12, atol=1e-13)
+        torch.testing.assert_close(costs[k], pilco.expected_cost(), rtol=1e-12, atol=1e-14)
+
+
+def test_one_step_propagation_monte_carlo(make_mgpr, mc):
+    """Exact one-step law of the moment-matched model.
+
+    x1 = x0 + Δ with Δ | x̃ ~ N(μ(x̃), diag σ²(x̃)), x̃ = [x0, u], μ, σ² = MGPR.predict.
+
+    With a linear unsquashed controller u = W x0 + b the moment-matched mean and covariance of
+    x1 are the exact moments of this law (no Gaussian approximation enters one step).
+    """
+    pilco = _pilco(make_mgpr, horizon=1, n=30, seed=2)
+    means, covs = pilco.propagate(horizon=1)
+    gen = torch.Generator().manual_seed(3)
+    x0 = mc.sample(pilco.initial_mean, pilco.initial_cov, N_MC, gen)
+    W, b = pilco.controller.weight.detach(), pilco.controller.bias.detach()
+    u = x0 @ W.T + b
+    mu, var = pilco.model.predict(torch.cat([x0, u], -1))
+    delta = mu + var.sqrt() * torch.randn(mu.shape, generator=gen, dtype=DT)
+    x1 = x0 + delta
+    mc.assert_mean(x1, means[1])
+    mc.assert_cov(x1, x1, covs[1])
+
+
+def test_propagate_step_composes_controller_and_model_moments(make_mgpr, random_spd):
+    """The documented steps, with an RBF controller with sine squashing (public moment maps)."""
+    gen = torch.Generator().manual_seed(4)
+    ctrl = RBFController(2, 1, 5, max_action=1.5, generator=gen)
+    with torch.no_grad():
+        ctrl.targets.copy_(torch.randn(5, 1, generator=gen, dtype=DT))
+    model = make_mgpr(n=20, E=3, D=2, seed=5)
+    m = torch.tensor([0.1, 0.4], dtype=DT)
+    S = random_spd(2, gen, scale=0.3)
+    with torch.no_grad():
+        new_m, new_S = propagate_step(m, S, ctrl.moment_matcher(), model.posterior_terms())
+        m_u, s_u, c_xu = ctrl.moment_match(m, S)
+        joint_m = torch.cat([m, m_u])
+        joint_S = torch.cat([torch.cat([S, c_xu], 1), torch.cat([c_xu.T, s_u], 1)], 0)
+        m_d, s_d, c_d = model.moment_match(joint_m, joint_S)
+    torch.testing.assert_close(new_m, m + m_d, rtol=1e-13, atol=1e-14)
+    torch.testing.assert_close(new_S, S + s_d + c_d[:2] + c_d[:2].T, rtol=1e-12, atol=1e-14)
+
+
+# ----------------------------------------------------------------------------- the cost
+def test_expected_cost_is_the_sum_over_steps_1_to_T(make_mgpr):
+    pilco = _pilco(make_mgpr, horizon=4)
+    means, covs = pilco.propagate()
+    with torch.no_grad():
+        per_step = torch.stack([pilco.cost.expected(means[t], covs[t]) for t in range(1, 5)])
+        variances = torch.stack(
+            [pilco.cost.expected(means[t], covs[t], return_variance=True)[1] for t in range(1, 5)]
+        )
+        total = pilco.expected_cost()
+        steps = pilco.expected_cost(per_step=True)
+        total_v, var_v = pilco.expected_cost(return_variance=True)
+    torch.testing.assert_close(total, per_step.sum(), rtol=1e-13, atol=0)
+    torch.testing.assert_close(steps, per_step, rtol=1e-13, atol=0)
+    torch.testing.assert_close(total_v, total, rtol=1e-13, atol=0)
+    torch.testing.assert_close(var_v, variances, rtol=1e-13, atol=0)
+
+
+def test_discount(make_mgpr):
+    gamma = 0.7
+    pilco = _pilco(make_mgpr, horizon=4, discount=gamma)
+    with torch.no_grad():
+        steps = pilco.expected_cost(per_step=True)  # undiscounted, (T,)
+        total = pilco.expected_cost()
+    want = sum(gamma**t * steps[t] for t in range(4))  # γ^(t-1) for t = 1..T
+    torch.testing.assert_close(total, want, rtol=1e-13, atol=0)
+    undiscounted = _pilco(make_mgpr, horizon=4)
+    with torch.no_grad():
+        torch.testing.assert_close(
+            undiscounted.expected_cost(per_step=True), steps, rtol=1e-13, atol=0
+        )
+
+
+class _ExpectedCost(nn.Module):
+    def __init__(self, pilco):
+        super().__init__()
+        self.ctrl = pilco.controller
+        self.pilco = pilco
+
+    def forward(self):
+        return self.pilco.expected_cost()
+
+
+@pytest.mark.parametrize("family", ["linear", "rbf-sin"])
+def test_expected_cost_gradcheck_wrt_controller_parameters(make_mgpr, family):
+    gen = torch.Generator().manual_seed(6)
+    if family == "linear":
+        ctrl = LinearController(2, 1, generator=gen)
+    else:
+        ctrl = RBFController(2, 1, 3, max_action=1.0, generator=gen)
+    pilco = _pilco(make_mgpr, controller=ctrl, horizon=3, n=8, seed=7)
+    wrapper = _ExpectedCost(pilco)
+    names = [name for name, _ in ctrl.named_parameters()]
+    params = [p.detach().clone().requires_grad_(True) for _, p in ctrl.named_parameters()]
+
+    def fn(*values):
+        swapped = {f"ctrl.{name}": v for name, v in zip(names, values, strict=True)}
+        return torch.func.functional_call(wrapper, swapped, ())
+
+    assert torch.autograd.gradcheck(fn, params)
+
+
+# ------------------------------------------------------------------------- policy search
+def _toy_linear_system():
+    """x' = x + 0.5 u learned by a GP; deadbeat gain u = -2 x reaches the origin in one step."""
+    gen = torch.Generator().manual_seed(8)
+    X = 4.0 * torch.rand(40, 2, generator=gen, dtype=DT) - 2.0
+    Y = 0.5 * X[:, 1:] + 0.01 * torch.randn(40, 1, generator=gen, dtype=DT)
+    model = MGPR(
+        X,
+        Y,
+        lengthscales=torch.tensor([3.0, 3.0], dtype=DT),
+        signal_variance=1.0,
+        noise_variance=1e-4,
+    )
+    cost = SaturatingCost(torch.zeros(1, dtype=DT), torch.tensor([4.0], dtype=DT))
+    ctrl = LinearController(1, 1, generator=torch.Generator().manual_seed(100))
+    pilco = PILCO(
+        model, ctrl, cost, 5, torch.tensor([1.0], dtype=DT), torch.tensor([[0.01]], dtype=DT)
+    )
+    return pilco
+
+
+def test_optimize_policy_decreases_cost_and_keeps_the_best_restart():
+    pilco = _toy_linear_system()
+    with torch.no_grad():
+        start = float(pilco.expected_cost())
+    result = pilco.optimize_policy(maxiter=5, restarts=3, seed=1)
+    assert len(result.restart_costs) == 3
+    assert result.expected_cost == min(result.restart_costs)
+    assert result.best_restart == result.restart_costs.index(min(result.restart_costs))
+    # Short runs end at different costs and the last restart is not the best, so the kept
+    # parameters must have been restored.
+    assert result.best_restart != 2
+    assert result.restart_costs[2] > result.expected_cost
+    with torch.no_grad():
+        after = float(pilco.expected_cost())
+    assert after == pytest.approx(result.expected_cost, rel=1e-12, abs=0)
+    assert result.expected_cost < start
+    assert result.evaluations >= 3
+
+
+def test_optimize_policy_averages_over_initial_distributions():
+    pilco = _toy_linear_system()
+    pilco.set_initial_state(
+        torch.tensor([[1.0], [-0.5]], dtype=DT), torch.tensor([[0.01]], dtype=DT)
+    )
+    with torch.no_grad():
+        start = pilco.expected_cost()
+    assert start.shape == (2,)
+    result = pilco.optimize_policy(maxiter=4, restarts=1)
+    with torch.no_grad():
+        after = pilco.expected_cost()
+    assert result.expected_cost == pytest.approx(float(after.mean()), rel=1e-12, abs=0)
+    assert result.expected_cost < float(start.mean())
+
+
+def test_optimize_policy_finds_the_deadbeat_gain():
+    pilco = _toy_linear_system()
+    result = pilco.optimize_policy(maxiter=30, restarts=1)
+    assert result.best_restart == 0
+    assert result.expected_cost < 0.01
+    assert float(pilco.controller.weight.detach()) == pytest.approx(-2.0, abs=0.1)
+
+
+# ------------------------------------------------------------------------------ bad input
+def test_constructor_rejects_mismatched_parts(make_mgpr):
+    model = make_mgpr(n=10, E=3, D=2)
+    cost = QuadraticCost(torch.zeros(2, dtype=DT), torch.ones(2, dtype=DT))
+    m0, S0 = torch.zeros(2, dtype=DT), torch.eye(2, dtype=DT)
+    with pytest.raises(
+        ValueError, match=r"model: expected inputs .* of size 2 \+ 2 = 4 .*got input_dim=3"
+    ):
+        PILCO(model, LinearController(2, 2), cost, 3, m0, S0)
+    with pytest.raises(
+        ValueError,
+        match=r"model: .* of size 3 \+ 1 = 4 and 3 outputs.* got input_dim=3, output_dim=2",
+    ):
+        PILCO(
+            model,
+            LinearController(3, 1),
+            QuadraticCost(torch.zeros(3, dtype=DT), torch.ones(3, dtype=DT)),
+            3,
+            torch.zeros(3, dtype=DT),
+            torch.eye(3, dtype=DT),
+        )
+    with pytest.raises(ValueError, match="cost: expected state_dim 2, got 3"):
+        PILCO(
+            model,
+            LinearController(2, 1),
+            QuadraticCost(torch.zeros(3, dtype=DT), torch.ones(3, dtype=DT)),
+            3,
+            m0,
+            S0,
+        )
+    with pytest.raises(ValueError, match="horizon"):
+        PILCO(model, LinearController(2, 1), cost, 0, m0, S0)
+    for gamma in (0.0, 1.5):
+        with pytest.raises(ValueError, match="discount"):
+            PILCO(model, LinearController(2, 1), cost, 3, m0, S0, discount=gamma)
+
+
+def test_initial_state_is_validated(make_mgpr):
+    model = make_mgpr(n=10, E=3, D=2)
+    ctrl = LinearController(2, 1)
+    cost = QuadraticCost(torch.zeros(2, dtype=DT), torch.ones(2, dtype=DT))
+    m0 = torch.zeros(2, dtype=DT)
+    bad_cov = torch.tensor([[1.0, 0.0], [0.0, -0.1]], dtype=DT)
+    with pytest.raises(
+        ValueError, match=r"initial_cov: covariance of shape \(2, 2\) is not positive semi-definite"
+    ):
+        PILCO(model, ctrl, cost, 3, m0, bad_cov)
+    with pytest.raises(
+        ValueError, match=r"initial_mean: expected shape \(\.\.\., 2\) .*got \(3,\)"
+    ):
+        PILCO(model, ctrl, cost, 3, torch.zeros(3, dtype=DT), torch.eye(2, dtype=DT))
+    with pytest.raises(ValueError, match="initial_mean: expected finite values"):
+        PILCO(model, ctrl, cost, 3, torch.tensor([math.nan, 0.0], dtype=DT), torch.eye(2, dtype=DT))
+    pilco = PILCO(model, ctrl, cost, 3, m0, torch.eye(2, dtype=DT))
+    with pytest.raises(ValueError, match=r"initial_cov: .*not symmetric"):
+        pilco.set_initial_state(m0, torch.tensor([[1.0, 0.5], [0.0, 1.0]], dtype=DT))
+    with pytest.raises(ValueError, match="maxiter, restarts"):
+        pilco.optimize_policy(maxiter=0)
