@@ -470,6 +470,38 @@ class LearningLoop:
             raise RuntimeError("the predicted cost is not finite")
 
 
+def load_run(run_dir: Path | str) -> LearningLoop:
+    """A :class:`LearningLoop` restored from a run directory's checkpoint (nothing is run)."""
+    import tomllib
+
+    from .experiments import DEFAULTS, _merge
+
+    path = Path(run_dir) / "config.toml"
+    if not path.exists():
+        raise ConfigError(f"{run_dir}: not a run directory (no config.toml)")
+    loop = LearningLoop(
+        _merge(DEFAULTS, tomllib.loads(path.read_text())), run_dir, progress=lambda _m: None
+    )
+    loop.restore()
+    return loop
+
+
+def pilco_of(loop: LearningLoop) -> PILCO:
+    """The PILCO problem (model, controller, cost, initial state) of a restored run."""
+    if loop.model is None or loop.controller is None or loop.normalizer is None:
+        raise ValueError(f"{loop.run.root}: the run has no learned model and controller yet")
+    m_z, s_z = loop.normalizer.normalize_gaussian(loop.initial_mean, loop.initial_cov)
+    return PILCO(
+        loop.model,
+        loop.controller,
+        NormalizedCost(loop.raw_cost, loop.normalizer),
+        loop.config["horizon"],
+        m_z,
+        s_z,
+        features=loop.features,
+    )
+
+
 def _arrays(state: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
     return {k: v.detach().numpy() for k, v in state.items() if v is not None}
 
