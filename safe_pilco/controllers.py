@@ -20,6 +20,7 @@ import torch
 from torch import Tensor, nn
 
 from ._validation import as_tensor, check_finite, check_gaussian, check_last_dims, check_positive
+from .linalg import jittered_cholesky
 from .moments.se import SETerms, se_ard_kernel, se_moment_match_factor
 from .moments.squash import SquashName, squash, squash_moments
 
@@ -219,7 +220,9 @@ class RBFController(Controller):
         log_sf2 = torch.zeros_like(inv_ell[..., 0])
         K = se_ard_kernel(self.centres, self.centres, inv_ell, log_sf2)
         eye = torch.eye(self.num_basis, dtype=K.dtype, device=K.device)
-        chol = torch.linalg.cholesky(K + RBF_NOISE_VARIANCE * eye)
+        chol, _ = jittered_cholesky(
+            K + RBF_NOISE_VARIANCE * eye, name="RBF controller kernel matrix"
+        )
         beta = torch.cholesky_solve(self.targets.T[..., None], chol).squeeze(-1)  # (F, N)
         return SETerms(
             inputs=self.centres,

@@ -202,7 +202,10 @@ class PILCO:
             initial distribution). Raises :class:`NumericalError` if the prediction is not finite.
         """
         steps = self.horizon if horizon is None else int(horizon)
-        controller_moments = self.controller.moment_matcher()
+        try:
+            controller_moments = self.controller.moment_matcher()
+        except torch.linalg.LinAlgError as exc:
+            raise NumericalError(f"PILCO.propagate: the controller failed: {exc}") from exc
         model_terms = self.model.posterior_terms()
         mean, cov = self.initial_mean, self.initial_cov
         means, covs = [mean], [cov]
@@ -314,7 +317,7 @@ class PILCO:
     def _objective_or_none(self, objective: Callable[[], Tensor] | None = None) -> Tensor | None:
         try:
             value = objective() if objective is not None else self.expected_cost().mean()
-        except NumericalError:
+        except (NumericalError, torch.linalg.LinAlgError):
             return None
         return value if bool(torch.isfinite(value)) else None
 

@@ -292,3 +292,21 @@ def test_initial_state_is_validated(make_mgpr):
         pilco.set_initial_state(m0, torch.tensor([[1.0, 0.5], [0.0, 1.0]], dtype=DT))
     with pytest.raises(ValueError, match="maxiter, restarts"):
         pilco.optimize_policy(maxiter=0)
+
+
+def test_non_finite_controller_parameters_raise_numerical_error_not_linalg_error() -> None:
+    """A line-search trial point may push the RBF parameters to inf/NaN: the objective must
+    report it as NumericalError (which policy search handles), never a raw LinAlgError."""
+    from safe_pilco import MGPR, PILCO, NumericalError, RBFController, SaturatingCost
+
+    gen = torch.Generator().manual_seed(0)
+    X = torch.randn(20, 3, generator=gen, dtype=torch.float64)
+    model = MGPR(X, 0.1 * X[:, :2])
+    controller = RBFController(2, 1, 5, max_action=1.0, generator=gen)
+    cost = SaturatingCost(torch.zeros(2, dtype=torch.float64), torch.eye(2, dtype=torch.float64))
+    pilco = PILCO(model, controller, cost, 3, torch.zeros(2), 0.01 * torch.eye(2))
+    with torch.no_grad():
+        controller.log_lengthscales.fill_(float("inf"))
+    with pytest.raises(NumericalError):
+        pilco.expected_cost()
+    assert pilco._objective_or_none() is None
