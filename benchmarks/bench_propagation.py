@@ -2,9 +2,13 @@
 
 Configuration (issue 2): state dim 4, action dim 1, RBF controller with 50 basis functions,
 T = 40, float64, 2 threads, n training transitions of a smooth synthetic dynamics model.
-Each n runs in a fresh subprocess so that its peak resident memory (``ru_maxrss``) is its own.
+Each (n, kernel) runs in a fresh subprocess so that its peak resident memory (``ru_maxrss``) is
+its own. ``torch`` is the pure-torch moment-matching path, ``fused`` the C++ kernel
+(``safe_pilco/moments/_fused.cpp``, built on first use); the TF/GPflow reference times are the
+ones measured on this kind of machine (issue 2).
 
-    python benchmarks/bench_propagation.py [--sizes 100 300 1000] [--repeats 5] [--out FILE]
+    python benchmarks/bench_propagation.py [--sizes 100 300 1000] [--paths torch fused]
+        [--repeats 5] [--threads 2] [--out FILE]
 
 Prints a table and writes JSON (default ``benchmarks/results/propagation.json``).
 """
@@ -24,12 +28,17 @@ from pathlib import Path
 REFERENCE_TF = {100: (0.28, 0.9), 300: (1.5, 2.1), 1000: (22.8, 14.3)}
 
 
-def measure(n: int, repeats: int, threads: int, horizon: int) -> dict[str, float]:
+def measure(n: int, repeats: int, threads: int, horizon: int, path: str) -> dict[str, float]:
     import torch
 
+    import safe_pilco.moments.se as se
     from safe_pilco import MGPR, PILCO, RBFController, SaturatingCost
+    from safe_pilco.moments.fused import fused_available
 
     torch.set_num_threads(threads)
+    se.USE_FUSED = path == "fused"
+    if path == "fused" and not fused_available():
+        raise SystemExit("the fused kernel is not available on this machine")
     gen = torch.Generator().manual_seed(0)
     D, F = 4, 1
     X = torch.randn(n, D + F, generator=gen, dtype=torch.float64)
@@ -60,7 +69,13 @@ def measure(n: int, repeats: int, threads: int, horizon: int) -> dict[str, float
     once()  # warm-up
     times = sorted(once() for _ in range(repeats))
     peak_gib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
-    return {"n": n, "median_s": times[len(times) // 2], "min_s": times[0], "peak_rss_gib": peak_gib}
+    return {
+        "n": n,
+        "path": path,
+        "median_s": times[len(times) // 2],
+        "min_s": times[0],
+        "peak_rss_gib": peak_gib,
+    }
 
 
 def main() -> None:
@@ -74,44 +89,45 @@ def main() -> None:
     parser.add_argument(
         "--out", type=Path, default=Path(__file__).parent / "results" / "propagation.json"
     )
+    parser.add_argument(
+        "--paths",
+        nargs="+",
+        default=["torch", "fused"],
+        choices=["torch", "fused"],
+        help="moment-matching kernels to time (default: both)",
+    )
     parser.add_argument("--worker", type=int, help=argparse.SUPPRESS)
+    parser.add_argument("--path", default="torch", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker is not None:
-        print(json.dumps(measure(args.worker, args.repeats, args.threads, args.horizon)))
+        row = measure(args.worker, args.repeats, args.threads, args.horizon, args.path)
+        print(json.dumps(row))
         return
     rows = []
     for n in args.sizes:
-        out = subprocess.run(
-            [
-                sys.executable,
-                __file__,
-                "--worker",
-                str(n),
-                "--repeats",
-                str(args.repeats),
-                "--threads",
-                str(args.threads),
-                "--horizon",
-                str(args.horizon),
-            ],
-            check=True,
-            capture_output=True,
-            text=True,
-        )
-        rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
+        for path in args.paths:
+            cmd = [sys.executable, __file__, "--worker", str(n), "--path", path]
+            cmd += ["--repeats", str(args.repeats), "--threads", str(args.threads)]
+            cmd += ["--horizon", str(args.horizon)]
+            out = subprocess.run(cmd, check=True, capture_output=True, text=True)
+            rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
     import torch
 
     print(
-        f"expected_cost() + backward, D=4, F=1, RBF 50, T={args.horizon}, float64, {args.threads} threads"
+        f"expected_cost() + backward, D=4, F=1, RBF 50, T={args.horizon}, float64, "
+        f"{args.threads} threads"
     )
-    print(f"{'n':>6} {'median s':>10} {'min s':>8} {'peak GiB':>9} {'TF s':>7} {'speed-up':>9}")
+    print(
+        f"{'n':>6} {'kernel':>7} {'median s':>9} {'min s':>7} {'peak GiB':>9} {'TF s':>6} "
+        f"{'speed-up':>9}"
+    )
     for row in rows:
         ref = REFERENCE_TF.get(row["n"])
         ratio = f"{ref[0] / row['median_s']:.1f}x" if ref else "-"
         ref_s = f"{ref[0]:.2f}" if ref else "-"
         print(
-            f"{row['n']:>6} {row['median_s']:>10.3f} {row['min_s']:>8.3f} {row['peak_rss_gib']:>9.2f} "
-            f"{ref_s:>7} {ratio:>9}"
+            f"{row['n']:>6} {row['path']:>7} {row['median_s']:>9.3f} {row['min_s']:>7.3f} "
+            f"{row['peak_rss_gib']:>9.2f} {ref_s:>6} {ratio:>9}"
         )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     meta = {

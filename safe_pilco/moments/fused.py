@@ -16,8 +16,11 @@ import hashlib
 import logging
 import os
 import shutil
+import sys
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from types import ModuleType
 
@@ -55,13 +58,23 @@ def _simd_flags() -> list[str]:
     return []
 
 
+def _openmp_flags() -> list[str]:
+    """``-fopenmp`` where torch's intra-op parallelism is OpenMP (Linux builds): ``at::parallel_for``
+    is inline code that runs serially unless the extension itself is compiled with OpenMP. The
+    extension then links ``libgomp.so.1``, which resolves to the copy torch has already loaded."""
+    if "OpenMP" in torch.__config__.parallel_info() and not sys.platform.startswith("darwin"):
+        return ["-fopenmp"]
+    return []
+
+
 def compile_flags() -> list[str]:
     """Compiler flags of the kernel.
 
     No ``-march=native`` (a cached build must run on any CPU of its flavour) and no ``-ffast-math``
     (it assumes finite values and, linked into a shared library by gcc < 13, turns on
     flush-to-zero for the whole process). The flags below let gcc vectorise the reductions and,
-    with glibc's libmvec, ``exp``.
+    through glibc's libmvec, ``exp`` in float32 and in the baseline (non-AVX2) build; the AVX2
+    build has its own float64 ``exp`` (within 1 ulp of glibc's; see ``_fused.cpp``).
     """
     return [
         "-O3",
@@ -69,19 +82,58 @@ def compile_flags() -> list[str]:
         "-fno-trapping-math",
         "-fassociative-math",
         "-fno-signed-zeros",
+        "-ffp-contract=fast",
+        *_openmp_flags(),
         *_simd_flags(),
     ]
 
 
 def _extension_name(flags: list[str]) -> str:
-    """Name of the build: one per flavour (SIMD flags) and source/flag hash."""
-    digest = hashlib.sha256(_SOURCE.read_bytes() + " ".join(flags).encode()).hexdigest()[:10]
+    """Name of the build: its flavour (SIMD flags) and a hash of the source, flags, torch and
+    Python versions (a cached build is only reused for the same of each)."""
+    key = " ".join([*flags, torch.__version__, sys.version]).encode()
+    digest = hashlib.sha256(_SOURCE.read_bytes() + key).hexdigest()[:10]
     flavour = "avx2" if "-mavx2" in flags else "base"
     return f"safe_pilco_fused_{flavour}_{digest}"
 
 
 def _disabled() -> bool:
     return os.environ.get(ENV_DISABLE, "").strip().lower() in ("1", "true", "yes", "on")
+
+
+def _ninja_dir() -> str | None:
+    """A folder holding ``ninja`` when it is not on ``PATH``: the running Python's ``bin`` (a venv
+    used without activating it) or that of PyPI's ``ninja`` package; ``None`` otherwise."""
+    candidates = [Path(sys.executable).parent]
+    try:
+        import ninja  # PyPI's ninja wheel
+
+        candidates.append(Path(ninja.BIN_DIR))
+    except (ImportError, AttributeError):
+        pass
+    for folder in candidates:
+        exe = folder / "ninja"
+        if exe.is_file() and os.access(exe, os.X_OK):
+            return str(folder)
+    return None
+
+
+@contextmanager
+def _ninja_on_path() -> Iterator[None]:
+    """Put :func:`_ninja_dir` on ``PATH`` while building (torch's builder runs ``ninja``)."""
+    folder = None if shutil.which("ninja") else _ninja_dir()
+    if folder is None:
+        yield
+        return
+    before = os.environ.get("PATH")
+    os.environ["PATH"] = folder + os.pathsep + (before or "")
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop("PATH", None)
+        else:
+            os.environ["PATH"] = before
 
 
 def _missing_tool() -> str | None:
@@ -91,9 +143,45 @@ def _missing_tool() -> str | None:
     compiler = os.environ.get("CXX", "c++")
     if shutil.which(compiler) is None:
         return f"C++ compiler {compiler!r} not found"
-    if not cpp_extension.is_ninja_available():
-        return "ninja not found (pip install ninja)"
+    with _ninja_on_path():
+        if not cpp_extension.is_ninja_available():
+            return "ninja not found (pip install ninja)"
     return None
+
+
+#: A build lock older than this (seconds) is taken to be left by a killed build and removed.
+STALE_LOCK_SECONDS = 300.0
+
+
+def _build_directory(name: str) -> Path:
+    """``$SAFE_PILCO_BUILD_DIR/name``, else torch's folder for the extension ``name``."""
+    from torch.utils import cpp_extension
+
+    root = os.environ.get(ENV_BUILD_DIR)
+    if root:
+        return Path(root).expanduser() / name
+    try:
+        return Path(cpp_extension._get_build_directory(name, verbose=False))
+    except AttributeError:  # private in torch; its public root is the fallback
+        return Path(cpp_extension.get_default_build_root()) / name
+
+
+def _clear_stale_lock(build_dir: Path, max_age: float = STALE_LOCK_SECONDS) -> None:
+    """Wait for a build lock (``build_dir/lock``) to go; remove it once it is ``max_age`` old.
+
+    torch's builder waits for that file forever, and a build that was killed leaves it behind.
+    """
+    lock = build_dir / "lock"
+    while True:
+        try:
+            age = time.time() - lock.stat().st_mtime
+        except FileNotFoundError:
+            return
+        if age > max_age:
+            _log.warning("removing the stale build lock %s (%.0f s old)", lock, age)
+            lock.unlink(missing_ok=True)
+            return
+        time.sleep(min(1.0, max_age - age + 0.01))
 
 
 def _build() -> ModuleType:
@@ -101,18 +189,18 @@ def _build() -> ModuleType:
 
     flags = compile_flags()
     name = _extension_name(flags)
-    build_dir: str | None = None
-    root = os.environ.get(ENV_BUILD_DIR)
-    if root:
-        build_dir = str(Path(root).expanduser() / name)
-        os.makedirs(build_dir, exist_ok=True)
-    return cpp_extension.load(
-        name=name,
-        sources=[str(_SOURCE)],
-        extra_cflags=flags,
-        build_directory=build_dir,
-        verbose=False,
-    )
+    build_dir = _build_directory(name)
+    build_dir.mkdir(parents=True, exist_ok=True)
+    _clear_stale_lock(build_dir)
+    with _ninja_on_path():
+        return cpp_extension.load(
+            name=name,
+            sources=[str(_SOURCE)],
+            extra_cflags=flags,
+            extra_ldflags=_openmp_flags(),
+            build_directory=str(build_dir),
+            verbose=False,
+        )
 
 
 def load_fused() -> ModuleType | None:
@@ -134,6 +222,7 @@ def load_fused() -> ModuleType | None:
         else:
             _reason = _missing_tool()
             if _reason is None:
+                _log.info("loading the fused CPU kernel (built on first use: about a minute)")
                 start = time.perf_counter()
                 try:
                     _module = _build()
@@ -207,7 +296,8 @@ def exp_bilinear_forward(
         s.contiguous(),
         beta_a.contiguous(),
         beta_b.contiguous(),
-        empty if M is None else M.contiguous(),
+        # M's (n, m) blocks are made contiguous in C++; its outer dims may be strided.
+        empty if M is None else M,
         bool(need_u),
         bool(need_v),
         bool(need_ba),

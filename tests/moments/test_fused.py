@@ -1,0 +1,379 @@
+"""Tests of the fused C++ CPU kernel of ``exp_bilinear_sum`` against the pure-torch reference.
+
+The kernel is built once per test session (the first build takes about a minute); the tests of
+the kernel itself are skipped, with the reason, only where it cannot be built at all.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import subprocess
+import sys
+import textwrap
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from types import ModuleType
+
+import pytest
+import torch
+
+import safe_pilco.moments.se as se
+from safe_pilco.moments import fused
+from safe_pilco.moments.se import SETerms, exp_bilinear_sum, se_moment_match
+
+DT = torch.float64
+NEEDS = ("need_u", "need_v", "need_s", "need_ba", "need_bb")
+OUTPUTS = ("y", "jac_u", "jac_v", "col_sum", "jac_ba", "q_t_beta_a")
+
+
+@pytest.fixture(scope="module")
+def kernel() -> ModuleType:
+    """The compiled kernel (built on first use, cached on disk); skip where it cannot be built."""
+    module = fused.load_fused()
+    if module is None:
+        pytest.skip(f"fused kernel unavailable on this machine: {fused.unavailable_reason()}")
+    return module
+
+
+@contextmanager
+def _path(use_fused: bool) -> Iterator[None]:
+    """Force the fused (``True``) or pure-torch (``False``) path of ``exp_bilinear_sum``."""
+    before = se.USE_FUSED
+    se.USE_FUSED = use_fused
+    try:
+        yield
+    finally:
+        se.USE_FUSED = before
+
+
+@contextmanager
+def _threads(num: int) -> Iterator[None]:
+    before = torch.get_num_threads()
+    torch.set_num_threads(num)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def _inputs(
+    L: int, P: int, n: int, m: int, k: int, pd: int, m_kind: str | None, dtype=DT, seed: int = 0
+) -> tuple[torch.Tensor, ...]:
+    """Flattened ``U, V, s, β_a, β_b`` and ``M`` (``(Pd, n, m)``, ``(L, Pd, n, m)`` or ``None``)."""
+    gen = torch.Generator().manual_seed(seed)
+    scale = 1.0 / k**0.5
+    U = scale * torch.randn(L, P, n, k, generator=gen, dtype=dtype)
+    V = scale * torch.randn(L, P, m, k, generator=gen, dtype=dtype)
+    s = 0.5 * torch.randn(L, P, m, generator=gen, dtype=dtype)
+    beta_a = torch.randn(L, P, n, generator=gen, dtype=dtype)
+    beta_b = torch.randn(L, P, m, generator=gen, dtype=dtype)
+    M = None
+    if pd and m_kind == "3d":
+        M = torch.randn(pd, n, m, generator=gen, dtype=dtype)
+    elif pd and m_kind == "4d":
+        M = torch.randn(L, pd, n, m, generator=gen, dtype=dtype)
+    return U, V, s, beta_a, beta_b, M
+
+
+def _assert_close(got: torch.Tensor, want: torch.Tensor, dtype=DT, name: str = "") -> None:
+    """float64: 1e-12 relative, 1e-14 absolute on the tensor's scale; float32 looser."""
+    scale = max(1.0, float(want.abs().max())) if want.numel() else 1.0
+    rtol, atol = (1e-12, 1e-14 * scale) if dtype == torch.float64 else (2e-5, 2e-6 * scale)
+    torch.testing.assert_close(got, want, rtol=rtol, atol=atol, msg=lambda m: f"{name}: {m}")
+
+
+# (L, P, n, m, k, Pd, kind of M): n != m; m > 128 and n > 8 exercise the column chunks and row
+# blocks; k = 13 the generic (not unrolled) path; the last two are large enough (>= ~32k entries
+# of Q per thread) to be split between threads, one with a single pair cut in three.
+SHAPES = [
+    (1, 1, 7, 5, 3, 0, None),
+    (1, 3, 20, 33, 6, 1, "3d"),
+    (3, 3, 17, 9, 6, 1, "4d"),
+    (1, 10, 40, 31, 6, 4, "3d"),
+    (3, 10, 13, 140, 3, 4, "4d"),
+    (3, 1, 150, 261, 6, 1, "3d"),
+    (1, 3, 25, 19, 13, 3, "4d"),
+    (3, 3, 9, 300, 7, 3, "3d"),
+    (1, 1, 400, 300, 6, 1, "3d"),
+    (2, 3, 100, 200, 6, 2, "4d"),
+]
+SHAPE_IDS = ["L{}-P{}-n{}-m{}-k{}-Pd{}-{}".format(*shape) for shape in SHAPES]
+
+
+@pytest.mark.parametrize("threads", [1, 3])
+@pytest.mark.parametrize("shape", SHAPES, ids=SHAPE_IDS)
+def test_forward_outputs_match_torch_path(kernel, shape, threads):
+    U, V, s, ba, bb, M = _inputs(*shape)
+    for needs in [(True,) * 5, (True, False, True, False, False), (False,) * 5]:
+        want = se._exp_bilinear_forward_torch(U, V, s, ba, bb, M, *needs)
+        with _threads(threads):
+            got = fused.exp_bilinear_forward(U, V, s, ba, bb, M, *needs)
+        for name, g, w in zip(OUTPUTS, got, want, strict=True):
+            assert (g is None) == (w is None), name
+            if w is not None:
+                assert g.shape == w.shape and g.dtype == w.dtype, name
+                _assert_close(g, w, name=f"{name} {needs}")
+
+
+@pytest.mark.parametrize("shape", SHAPES[1:6], ids=SHAPE_IDS[1:6])
+def test_forward_outputs_match_torch_path_float32(kernel, shape):
+    U, V, s, ba, bb, M = _inputs(*shape, dtype=torch.float32)
+    want = se._exp_bilinear_forward_torch(U, V, s, ba, bb, M, *(True,) * 5)
+    got = fused.exp_bilinear_forward(U, V, s, ba, bb, M, *(True,) * 5)
+    for name, g, w in zip(OUTPUTS, got, want, strict=True):
+        assert g.dtype == torch.float32, name
+        _assert_close(g, w, dtype=torch.float32, name=name)
+
+
+def _value_and_grads(args, M, grad_y, use_fused: bool) -> list[torch.Tensor]:
+    """``y`` and the gradients of ``Σ grad_y ∘ y`` w.r.t. the inputs that require one."""
+    leaves = [a.detach().clone().requires_grad_(a.requires_grad) for a in args]
+    with _path(use_fused):
+        y = exp_bilinear_sum(*leaves, M)
+    wrt = [a for a in leaves if a.requires_grad]
+    grads = torch.autograd.grad((y * grad_y).sum(), wrt)
+    return [y.detach(), *grads]
+
+
+@pytest.mark.parametrize("v_grad", [False, True], ids=["V-const", "V-grad"])
+@pytest.mark.parametrize("beta_grad", [False, True], ids=["beta-const", "beta-grad"])
+@pytest.mark.parametrize("shape", SHAPES[1:5], ids=SHAPE_IDS[1:5])
+def test_gradients_match_torch_path(kernel, shape, v_grad, beta_grad):
+    U, V, s, ba, bb, M = _inputs(*shape, seed=1)
+    U.requires_grad_()
+    s.requires_grad_()
+    V.requires_grad_(v_grad)
+    ba.requires_grad_(beta_grad)
+    bb.requires_grad_(beta_grad)
+    grad_y = torch.randn(U.shape[:2], generator=torch.Generator().manual_seed(2), dtype=DT)
+    want = _value_and_grads((U, V, s, ba, bb), M, grad_y, use_fused=False)
+    got = _value_and_grads((U, V, s, ba, bb), M, grad_y, use_fused=True)
+    assert len(got) == len(want) == 3 + int(v_grad) + 2 * int(beta_grad)
+    for i, (g, w) in enumerate(zip(got, want, strict=True)):
+        _assert_close(g, w, name=f"output {i}")
+
+
+def test_broadcast_leading_dims_and_expanded_M(kernel):
+    """``exp_bilinear_sum``'s broadcasting and a 4-D ``M`` that is a stride-0 expansion."""
+    gen = torch.Generator().manual_seed(3)
+    P, n, m, k, pd = 3, 11, 14, 5, 2
+    U = torch.randn(3, P, n, k, generator=gen, dtype=DT).mul_(0.4).requires_grad_()
+    V = torch.randn(P, m, k, generator=gen, dtype=DT).mul_(0.4).requires_grad_()
+    s = torch.randn(2, 1, P, m, generator=gen, dtype=DT).requires_grad_()
+    ba = torch.randn(3, P, n, generator=gen, dtype=DT)
+    bb = torch.randn(2, 3, P, m, generator=gen, dtype=DT)
+    M = torch.randn(pd, n, m, generator=gen, dtype=DT).expand(2, 3, pd, n, m)
+    grad_y = torch.randn(2, 3, P, generator=gen, dtype=DT)
+    want = _value_and_grads((U, V, s, ba, bb), M, grad_y, use_fused=False)
+    got = _value_and_grads((U, V, s, ba, bb), M, grad_y, use_fused=True)
+    assert got[0].shape == (2, 3, P)
+    for i, (g, w) in enumerate(zip(got, want, strict=True)):
+        _assert_close(g, w, name=f"output {i}")
+
+
+def test_gradcheck_fused_path(kernel):
+    U, V, s, ba, bb, M = _inputs(2, 3, 6, 5, 3, 2, "4d", seed=4)
+    args = [a.requires_grad_() for a in (U, V, s, ba, bb)]
+    with _path(True):
+        assert torch.autograd.gradcheck(lambda *a: exp_bilinear_sum(*a, M), args)
+        assert torch.autograd.gradcheck(lambda *a: exp_bilinear_sum(*a), args)
+
+
+def test_fused_path_is_used_and_switch_forces_torch(kernel, monkeypatch):
+    U, V, s, ba, bb, M = _inputs(1, 3, 6, 5, 3, 1, "3d")
+    calls = {"fused": 0, "torch": 0}
+    fused_fn, torch_fn = fused.exp_bilinear_forward, se._exp_bilinear_forward_torch
+
+    def count(key, fn):
+        def wrapped(*args):
+            calls[key] += 1
+            return fn(*args)
+
+        return wrapped
+
+    monkeypatch.setattr(fused, "exp_bilinear_forward", count("fused", fused_fn))
+    monkeypatch.setattr(se, "_exp_bilinear_forward_torch", count("torch", torch_fn))
+    with _path(True):
+        y_fused = exp_bilinear_sum(U, V, s, ba, bb, M)
+    assert calls == {"fused": 1, "torch": 0}
+    with _path(False):
+        y_torch = exp_bilinear_sum(U, V, s, ba, bb, M)
+    assert calls == {"fused": 1, "torch": 1}
+    # Not handled by the kernel (mixed dtypes): the torch path, whatever the switch says.
+    with _path(True):
+        exp_bilinear_sum(U, V, s, ba, bb, M.float())
+    assert calls == {"fused": 1, "torch": 2}
+    _assert_close(y_fused, y_torch)
+
+
+def test_extreme_exponents_underflow_and_overflow(kernel):
+    """Exponents far below -745 give exact zeros (and subnormals near it), as in torch."""
+    U, V, s, ba, bb, M = _inputs(1, 2, 9, 7, 3, 1, "3d")
+    s = s + torch.tensor([[0.0], [-744.0]], dtype=DT)  # pair 1: Q down to subnormals and 0
+    s[0, 1, :3] = -2000.0
+    want = se._exp_bilinear_forward_torch(U, V, s, ba, bb, M, *(True,) * 5)
+    got = fused.exp_bilinear_forward(U, V, s, ba, bb, M, *(True,) * 5)
+    for name, g, w in zip(OUTPUTS, got, want, strict=True):
+        torch.testing.assert_close(g, w, rtol=1e-12, atol=1e-300, msg=lambda m, n=name: f"{n} {m}")
+    s_big = s.clone()
+    s_big[0, 0, 0] = 800.0  # exp overflows: inf (or nan from inf - inf) where torch has them too
+    want = se._exp_bilinear_forward_torch(U, V, s_big, ba, bb, None, *(False,) * 5)[0]
+    got = fused.exp_bilinear_forward(U, V, s_big, ba, bb, None, *(False,) * 5)[0]
+    assert bool(torch.isfinite(got[0, 0])) == bool(torch.isfinite(want[0, 0])) is False
+    _assert_close(got[0, 1], want[0, 1])
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_elementwise_exp_accuracy(kernel, dtype):
+    """With ``n = 1``, ``U = V = 0`` and ``β_a = 1``, ``Qᵀβ_a`` is ``exp(s)`` element by element."""
+    gen = torch.Generator().manual_seed(6)
+    lo, hi = (-760.0, 720.0) if dtype == torch.float64 else (-110.0, 95.0)
+    s = torch.cat(
+        [
+            torch.empty(4000, dtype=DT).uniform_(lo, hi, generator=gen),
+            torch.empty(4000, dtype=DT).uniform_(-5.0, 5.0, generator=gen),
+            torch.tensor([0.0, -0.0, 1e-300, -745.13, -745.14, 709.78, 709.79, 88.7, -103.9]),
+            torch.tensor([float("inf"), -float("inf"), float("nan")]),
+        ]
+    ).to(dtype)
+    m = s.numel()
+    zeros = torch.zeros(1, 1, m, 2, dtype=dtype)
+    out = fused.exp_bilinear_forward(
+        zeros[:, :, :1],
+        zeros,
+        s.view(1, 1, m),
+        torch.ones(1, 1, 1, dtype=dtype),
+        torch.ones(1, 1, m, dtype=dtype),
+        None,
+        False,
+        False,
+        False,
+        False,
+        True,
+    )[5].view(m)
+    ref = torch.exp(s)  # decides which results are normal, subnormal, 0, inf or NaN
+    want = torch.exp(s.double())
+    tiny, eps = torch.finfo(dtype).tiny, torch.finfo(dtype).eps
+    normal = torch.isfinite(ref) & (ref >= tiny)
+    assert float(((out.double() - want) / want)[normal].abs().max()) <= 2 * eps
+    sub = torch.isfinite(ref) & (ref < tiny)
+    assert float((out.double() - want)[sub].abs().max()) <= tiny * eps
+    other = ~torch.isfinite(ref)
+    assert torch.equal(out[other].isnan(), ref[other].isnan())
+    assert torch.equal(out[other & ~ref.isnan()], ref[other & ~ref.isnan()])
+
+
+def test_empty_dimensions(kernel):
+    for n, m in [(0, 4), (4, 0)]:
+        U, V, s, ba, bb, M = _inputs(2, 3, n, m, 3, 1, "3d")
+        want = se._exp_bilinear_forward_torch(U, V, s, ba, bb, M, *(True,) * 5)
+        got = fused.exp_bilinear_forward(U, V, s, ba, bb, M, *(True,) * 5)
+        for name, g, w in zip(OUTPUTS, got, want, strict=True):
+            assert g.shape == w.shape, name
+            assert bool((g == 0).all()) and bool((w == 0).all()), name
+
+
+def test_se_moment_match_fused_matches_torch(kernel):
+    gen = torch.Generator().manual_seed(5)
+    n, E, D = 40, 3, 3
+    X = torch.randn(n, E, generator=gen, dtype=DT)
+    inv_ell = (1.0 + torch.rand(D, E, generator=gen, dtype=DT)).reciprocal().requires_grad_()
+    log_sf2 = (0.3 * torch.randn(D, generator=gen, dtype=DT)).requires_grad_()
+    beta = torch.randn(D, n, generator=gen, dtype=DT).requires_grad_()
+    A = torch.randn(D, n, n, generator=gen, dtype=DT)
+    inv_k = A @ A.transpose(-1, -2) / n + torch.eye(n, dtype=DT)
+    mean = (0.3 * torch.randn(2, E, generator=gen, dtype=DT)).requires_grad_()
+    B = 0.3 * torch.randn(2, E, E, generator=gen, dtype=DT)
+    cov = (B @ B.transpose(-1, -2)).requires_grad_()
+    params = (inv_ell, log_sf2, beta, mean, cov)
+
+    def run(use_fused: bool) -> list[torch.Tensor]:
+        terms = SETerms(X, inv_ell, log_sf2, beta, inv_k)
+        with _path(use_fused):
+            outs = se_moment_match(mean, cov, terms)
+        loss = sum(
+            (o * torch.linspace(0.5, 1.5, o.numel(), dtype=DT).view_as(o)).sum() for o in outs
+        )
+        return [o.detach() for o in outs] + list(torch.autograd.grad(loss, params))
+
+    for i, (g, w) in enumerate(zip(run(True), run(False), strict=True)):
+        _assert_close(g, w, name=f"output {i}")
+
+
+def test_build_failure_falls_back_with_one_warning(monkeypatch, caplog):
+    def fail() -> ModuleType:
+        raise RuntimeError("simulated compiler error")
+
+    monkeypatch.setattr(fused, "_build", fail)
+    monkeypatch.setattr(fused, "_missing_tool", lambda: None)
+    monkeypatch.setattr(fused, "_loaded", False)
+    monkeypatch.setattr(fused, "_module", None)
+    monkeypatch.setattr(fused, "_reason", None)
+    monkeypatch.setattr(fused, "_build_seconds", None)
+    monkeypatch.delenv(fused.ENV_DISABLE, raising=False)
+    U, V, s, ba, bb, M = _inputs(1, 3, 6, 5, 3, 1, "3d")
+    with caplog.at_level(logging.WARNING, logger=fused.__name__), _path(True):
+        y = exp_bilinear_sum(U, V, s, ba, bb, M)
+        exp_bilinear_sum(U, V, s, ba, bb, M)
+    assert not fused.fused_available()
+    assert "simulated compiler error" in (fused.unavailable_reason() or "")
+    warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warnings) == 1 and "simulated compiler error" in warnings[0].getMessage()
+    want = se._exp_bilinear_forward_torch(U, V, s, ba, bb, M, *(False,) * 5)[0]
+    torch.testing.assert_close(y, want, rtol=0, atol=0)
+
+
+def test_missing_ninja_falls_back(monkeypatch):
+    from torch.utils import cpp_extension
+
+    monkeypatch.setattr(cpp_extension, "is_ninja_available", lambda: False)
+    monkeypatch.setattr(fused, "_loaded", False)
+    monkeypatch.setattr(fused, "_module", None)
+    monkeypatch.setattr(fused, "_reason", None)
+    monkeypatch.delenv(fused.ENV_DISABLE, raising=False)
+    assert fused.load_fused() is None
+    assert "ninja" in (fused.unavailable_reason() or "")
+
+
+def test_stale_build_lock_is_removed_and_a_fresh_one_waited_for(tmp_path):
+    lock = tmp_path / "lock"
+    lock.touch()
+    old = time.time() - 2 * fused.STALE_LOCK_SECONDS
+    os.utime(lock, (old, old))
+    fused._clear_stale_lock(tmp_path)
+    assert not lock.exists()
+    lock.touch()  # a live build's lock: waited for until it is max_age old, then removed
+    start = time.perf_counter()
+    fused._clear_stale_lock(tmp_path, max_age=0.3)
+    assert not lock.exists() and time.perf_counter() - start >= 0.3
+    fused._clear_stale_lock(tmp_path)  # no lock: returns at once
+
+
+def test_env_var_disables_fused_kernel_in_subprocess(tmp_path):
+    script = textwrap.dedent(
+        """
+        import torch
+        from safe_pilco.moments import fused
+        from safe_pilco.moments.se import _exp_bilinear_forward_torch, exp_bilinear_sum
+        g = torch.Generator().manual_seed(0)
+        U = torch.randn(1, 2, 5, 3, generator=g, dtype=torch.float64)
+        V = torch.randn(1, 2, 4, 3, generator=g, dtype=torch.float64)
+        s = torch.randn(1, 2, 4, generator=g, dtype=torch.float64)
+        ba = torch.randn(1, 2, 5, generator=g, dtype=torch.float64)
+        bb = torch.randn(1, 2, 4, generator=g, dtype=torch.float64)
+        y = exp_bilinear_sum(U, V, s, ba, bb)
+        want = _exp_bilinear_forward_torch(U, V, s, ba, bb, None, *(False,) * 5)[0]
+        assert torch.equal(y, want)
+        assert fused.load_fused() is None and not fused.fused_available()
+        print("REASON:", fused.unavailable_reason())
+        """
+    )
+    env = {**os.environ, fused.ENV_DISABLE: "1", fused.ENV_BUILD_DIR: str(tmp_path)}
+    done = subprocess.run(
+        [sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 0, done.stderr
+    assert f"REASON: disabled by {fused.ENV_DISABLE}" in done.stdout
+    assert not any(tmp_path.iterdir())  # nothing was built
