@@ -7,6 +7,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from .figures import add_figures_command
+
 DEFAULT_EXPERIMENT = "mountain-car"
 
 
@@ -100,6 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--iterations", type=int, default=3, help="learning iterations (default 3)")
     demo.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     demo.set_defaults(func=_demo)
+    add_figures_command(sub)
     return parser
 
 

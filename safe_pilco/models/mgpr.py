@@ -275,7 +275,7 @@ class MGPR(nn.Module):
             K = self._noisy_gram(inv_ell, log_sf2, self.noise_variance.detach())
             chol, _ = jittered_cholesky(K, name="MGPR kernel matrix K + σ²_n I")
             beta = torch.cholesky_solve(self._Y.T[..., None], chol).squeeze(-1)  # (D, n)
-            inv_k = torch.cholesky_inverse(chol)
+            inv_k = torch.cholesky_inverse(chol).contiguous()  # row-major for the pair kernels
             terms = SETerms(
                 inputs=self._X,
                 inv_lengthscales=inv_ell,

@@ -1,0 +1,21 @@
+"""GP one-step predictions (± 2σ) of the held-out last episode against the realised increments.
+
+    python paper_figs/model_check.py RUN_DIR... [--out DIR]
+
+See :func:`safe_pilco.figures.figure_script` for the options (``--help``).
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+
+from safe_pilco.figures import figure_script
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return figure_script("model_check", argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,21 @@
+"""Long-term prediction (means ± 2σ) of a learned episode against the realised trajectory.
+
+    python paper_figs/prediction.py RUN_DIR... [--out DIR]
+
+See :func:`safe_pilco.figures.figure_script` for the options (``--help``).
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+
+from safe_pilco.figures import figure_script
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return figure_script("prediction", argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
