@@ -109,6 +109,32 @@ _OBSTACLE: dict[str, Any] = {
     },
 }
 
+_CARTPOLE: dict[str, Any] = {
+    "name": "cartpole-swingup",
+    "env": "SafePilco/CartPoleSwingUp-v0",
+    "horizon": 40,
+    "random_rollouts": 1,
+    "iterations": 15,
+    "angle_dims": [3],
+    "initial_state": {"mean": [0.0, 0.0, 0.0, 0.0], "std": [0.1, 0.1, 0.1, 0.1]},
+    "controller": {"type": "rbf", "num_basis": 50, "max_action": [10.0], "squash": "sat"},
+    # features [x, ẋ, θ̇, θ, sin θ, cos θ]; tip distance² = (x + l sin θ)² + l²(cos θ + 1)²
+    # with l = 0.5 m, width σ_c = 0.25 m: W = Cᵀ C / σ_c² on (x, sin θ, cos θ).
+    "cost": {
+        "on": "features",
+        "target": [0.0, 0.0, 0.0, 0.0, 0.0, -1.0],
+        "weights": [
+            [16.0, 0.0, 0.0, 0.0, 8.0, 0.0],
+            [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+            [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+            [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+            [8.0, 0.0, 0.0, 0.0, 4.0, 0.0],
+            [0.0, 0.0, 0.0, 0.0, 0.0, 4.0],
+        ],
+    },
+    "success": {"type": "final_cost", "steps": 10, "threshold": 0.2},
+}
+
 BUILTIN: dict[str, dict[str, Any]] = {
     "mountain-car": {
         "name": "mountain-car",
@@ -142,31 +168,7 @@ BUILTIN: dict[str, dict[str, Any]] = {
         },
         "success": {"type": "final_cost", "steps": 10, "threshold": 0.2},
     },
-    "cartpole-swingup": {
-        "name": "cartpole-swingup",
-        "env": "SafePilco/CartPoleSwingUp-v0",
-        "horizon": 40,
-        "random_rollouts": 1,
-        "iterations": 15,
-        "angle_dims": [3],
-        "initial_state": {"mean": [0.0, 0.0, 0.0, 0.0], "std": [0.1, 0.1, 0.1, 0.1]},
-        "controller": {"type": "rbf", "num_basis": 50, "max_action": [10.0], "squash": "sat"},
-        # features [x, ẋ, θ̇, θ, sin θ, cos θ]; tip distance² = (x + l sin θ)² + l²(cos θ + 1)²
-        # with l = 0.5 m, width σ_c = 0.25 m: W = Cᵀ C / σ_c² on (x, sin θ, cos θ).
-        "cost": {
-            "on": "features",
-            "target": [0.0, 0.0, 0.0, 0.0, 0.0, -1.0],
-            "weights": [
-                [16.0, 0.0, 0.0, 0.0, 8.0, 0.0],
-                [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
-                [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
-                [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
-                [8.0, 0.0, 0.0, 0.0, 4.0, 0.0],
-                [0.0, 0.0, 0.0, 0.0, 0.0, 4.0],
-            ],
-        },
-        "success": {"type": "final_cost", "steps": 10, "threshold": 0.2},
-    },
+    "cartpole-swingup": _CARTPOLE,
     "cart-double-pendulum": {
         "name": "cart-double-pendulum",
         "env": "SafePilco/CartDoublePendulum-v0",
@@ -218,6 +220,18 @@ BUILTIN: dict[str, dict[str, Any]] = {
             "weights": [0.0] * 7 + [1.071, 0.0, 0.0, 0.656, 0.0],
         },
         "success": {"type": "final_cost", "steps": 10, "threshold": 0.2},
+    },
+    "cartpole-limited": {
+        **{k: v for k, v in _CARTPOLE.items() if k != "name"},
+        "name": "cartpole-limited",
+        # the track is limited to |x| <= 0.7 m: g(x) = |x| - 0.7 <= 0 is safe
+        "env_kwargs": {"x_limit": 0.7},
+        "safety": {
+            "enabled": True,
+            "constraints": [{"type": "box", "low": [-0.7], "high": [0.7], "dims": [0]}],
+            "threshold": 0.2,
+            "penalty": 10.0,
+        },
     },
     "linear-cars": _LINEAR_CARS,
     "linear-cars-unsafe": {
