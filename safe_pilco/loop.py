@@ -201,9 +201,7 @@ class LearningLoop:
             atomic_write_npz(self.run.episode_path(index), episode.to_arrays() | predictions)
             atomic_write_npz(self.run.root / "data.npz", self._data_arrays())
         atomic_write_text(self.run.root / "metrics.csv", metrics_csv(self.rows))
-        atomic_write_text(
-            self.run.root / "decisions.jsonl", "".join(json.dumps(d) + "\n" for d in self.decisions)
-        )
+        self._write_decisions()
         checkpoint: dict[str, dict[str, np.ndarray]] = {}
         if self.model is not None:
             checkpoint["model"] = {
@@ -239,6 +237,10 @@ class LearningLoop:
             "reward": np.concatenate([e.rewards for e in eps]),
             "violation": np.concatenate([e.violations for e in eps]),
         }
+
+    def _write_decisions(self) -> None:
+        text = "".join(json.dumps(d) + "\n" for d in self.decisions)
+        atomic_write_text(self.run.root / "decisions.jsonl", text)
 
     def _episode_indices(self) -> list[int]:
         return [int(r["episode"]) for r in self.rows if r["kind"] != "rejected"]
@@ -281,9 +283,7 @@ class LearningLoop:
         # Files of an episode that was being written when the run stopped are rewritten later;
         # the metrics, decisions and data files are regenerated from the checkpoint now.
         atomic_write_text(self.run.root / "metrics.csv", metrics_csv(self.rows))
-        atomic_write_text(
-            self.run.root / "decisions.jsonl", "".join(json.dumps(d) + "\n" for d in self.decisions)
-        )
+        self._write_decisions()
         if self.episodes:
             atomic_write_npz(self.run.root / "data.npz", self._data_arrays())
         return done
@@ -369,16 +369,7 @@ class LearningLoop:
             seed=self._seed(index, 3),
         )
         t1 = time.perf_counter()
-        m_z, s_z = self.normalizer.normalize_gaussian(self.initial_mean, self.initial_cov)
-        pilco = PILCO(
-            self.model,
-            self.controller,
-            NormalizedCost(self.raw_cost, self.normalizer),
-            cfg["horizon"],
-            m_z,
-            s_z,
-            features=self.features,
-        )
+        pilco = pilco_of(self)
         restarts = cfg["policy"]["initial_restarts"] if first else cfg["policy"]["restarts"]
         estimator = None
         if self.constraints:
@@ -470,8 +461,8 @@ class LearningLoop:
             raise RuntimeError("the predicted cost is not finite")
 
 
-def load_run(run_dir: Path | str) -> LearningLoop:
-    """A :class:`LearningLoop` restored from a run directory's checkpoint (nothing is run)."""
+def read_run_config(run_dir: Path | str) -> dict[str, Any]:
+    """The configuration saved in a run directory, merged with the defaults (validated later)."""
     import tomllib
 
     from .experiments import DEFAULTS, _merge
@@ -479,9 +470,19 @@ def load_run(run_dir: Path | str) -> LearningLoop:
     path = Path(run_dir) / "config.toml"
     if not path.exists():
         raise ConfigError(f"{run_dir}: not a run directory (no config.toml)")
-    loop = LearningLoop(
-        _merge(DEFAULTS, tomllib.loads(path.read_text())), run_dir, progress=lambda _m: None
-    )
+    try:
+        return _merge(DEFAULTS, tomllib.loads(path.read_text()))
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+
+
+def load_run(run_dir: Path | str) -> LearningLoop:
+    """A :class:`LearningLoop` restored from a run directory's checkpoint (nothing is run).
+
+    Restoring regenerates ``metrics.csv``, ``decisions.jsonl`` and ``data.npz`` from the
+    checkpoint; do not call it on a directory that a running loop is writing.
+    """
+    loop = LearningLoop(read_run_config(run_dir), run_dir, progress=lambda _m: None)
     loop.restore()
     return loop
 
@@ -517,13 +518,4 @@ def resume_experiment(
     run_dir: Path | str, *, progress: Progress | None = None
 ) -> list[dict[str, Any]]:
     """Continue the run in ``run_dir`` with the configuration saved there."""
-    import tomllib
-
-    path = Path(run_dir) / "config.toml"
-    if not path.exists():
-        raise ConfigError(f"{run_dir}: not a run directory (no config.toml)")
-    config = tomllib.loads(path.read_text())
-    from .experiments import DEFAULTS, _merge
-
-    config = _merge(DEFAULTS, config)
-    return run_experiment(config, run_dir, progress=progress)
+    return run_experiment(read_run_config(run_dir), run_dir, progress=progress)
