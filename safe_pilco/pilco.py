@@ -238,14 +238,20 @@ class PILCO:
         """
         means, covs = self.propagate()
         exp_c, var_c = self.cost.moments(means[..., 1:, :], covs[..., 1:, :, :], return_variance)
-        if per_step:
-            result = exp_c
-        else:
-            weights = self.discount ** torch.arange(
-                self.horizon, dtype=exp_c.dtype, device=exp_c.device
-            )
-            result = (exp_c * weights).sum(-1)
+        result = exp_c if per_step else self.discounted_sum(exp_c)
         return (result, var_c) if return_variance else result
+
+    def trajectory_cost(self, means: Tensor, covs: Tensor) -> Tensor:
+        """``J`` of an already propagated trajectory ``means (..., T+1, D)``, ``covs (..., T+1, D, D)``."""
+        exp_c, _ = self.cost.moments(means[..., 1:, :], covs[..., 1:, :, :], False)
+        return self.discounted_sum(exp_c)
+
+    def discounted_sum(self, step_costs: Tensor) -> Tensor:
+        """``Σ_t γ^{t-1} c_t`` over the last dimension of ``step_costs: (..., T)``."""
+        weights = self.discount ** torch.arange(
+            step_costs.shape[-1], dtype=step_costs.dtype, device=step_costs.device
+        )
+        return (step_costs * weights).sum(-1)
 
     # ------------------------------------------------------------------------------ learning
     def optimize_models(self, **fit_kwargs: object) -> FitResult:

@@ -119,21 +119,18 @@ class SafePILCO:
         """``mean over initial distributions of (J + λ · risk)`` from one propagation."""
         lam = self.penalty if penalty is None else penalty
         means, covs = self.pilco.propagate()
-        exp_c, _ = self.pilco.cost.moments(means[..., 1:, :], covs[..., 1:, :, :], False)
-        weights = self.pilco.discount ** torch.arange(exp_c.shape[-1], dtype=exp_c.dtype)
         risk = self.risk_estimator.trajectory_risk(means, covs).penalty
-        return ((exp_c * weights).sum(-1) + lam * risk).mean()
+        return (self.pilco.trajectory_cost(means, covs) + lam * risk).mean()
 
     def evaluate(self) -> tuple[float, list[float], float]:
         """Predicted ``(risk, per-constraint risk, expected cost)`` of the current controller."""
         with torch.no_grad():
             means, covs = self.pilco.propagate()
             risk = self.risk_estimator.trajectory_risk(means, covs)
-            exp_c, _ = self.pilco.cost.moments(means[..., 1:, :], covs[..., 1:, :, :], False)
-        weights = self.pilco.discount ** torch.arange(exp_c.shape[-1], dtype=exp_c.dtype)
+            cost = self.pilco.trajectory_cost(means, covs)
         total = float(risk.total.max())  # the worst initial distribution decides
         per_k = risk.per_constraint.reshape(-1, risk.per_constraint.shape[-1]).amax(0).tolist()
-        return total, per_k, float((exp_c * weights).sum(-1).mean())
+        return total, per_k, float(cost.mean())
 
     def optimize_policy(
         self, maxiter: int = 50, restarts: int = 1, *, seed: int | None = None
