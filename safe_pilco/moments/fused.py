@@ -90,8 +90,12 @@ def compile_flags() -> list[str]:
 
 def _extension_name(flags: list[str]) -> str:
     """Name of the build: its flavour (SIMD flags) and a hash of the source, flags, torch and
-    Python versions (a cached build is only reused for the same of each)."""
-    key = " ".join([*flags, torch.__version__, sys.version]).encode()
+    Python versions, the source's path and the environment (``sys.prefix``): a cached build is
+    only reused for the same of each. torch's builder rebuilds in place whenever the source path
+    or include folders differ, so two checkouts or venvs sharing one name would rebuild in turn."""
+    key = " ".join(
+        [*flags, torch.__version__, sys.version, str(_SOURCE.resolve()), sys.prefix]
+    ).encode()
     digest = hashlib.sha256(_SOURCE.read_bytes() + key).hexdigest()[:10]
     flavour = "avx2" if "-mavx2" in flags else "base"
     return f"safe_pilco_fused_{flavour}_{digest}"
