@@ -20,6 +20,7 @@ id                                        class / entry point             max st
 ``SafePilco/ObstacleNavigation-v0``       :class:`ObstacleNavigationEnv`  40
 ``SafePilco/MountainCarFixedStart-v0``    wrapper of gymnasium's env      999
 ``SafePilco/PendulumFixedStart-v0``       wrapper of gymnasium's env      200
+``SafePilco/SafeSwimmer-v0``              :class:`SafeSwimmerEnv` (MuJoCo) 1000
 ========================================  ==============================  =========
 """
 
@@ -32,6 +33,7 @@ from .cartpole import CartPoleSwingUpEnv
 from .linear_cars import LinearCarsEnv
 from .obstacle_navigation import ObstacleNavigationEnv
 from .pendulum import PendulumSwingUpEnv
+from .swimmer import SafeSwimmerEnv
 from .unicycle import UnicycleEnv
 from .wrappers import (
     MountainCarFixedStart,
@@ -49,6 +51,7 @@ __all__ = [
     "ObstacleNavigationEnv",
     "PendulumFixedStart",
     "PendulumSwingUpEnv",
+    "SafeSwimmerEnv",
     "UnicycleEnv",
     "make_mountain_car_fixed_start",
     "make_pendulum_fixed_start",
@@ -65,6 +68,7 @@ _REGISTRY: tuple[tuple[str, str, int], ...] = (
     ("SafePilco/ObstacleNavigation-v0", "obstacle_navigation:ObstacleNavigationEnv", 40),
     ("SafePilco/MountainCarFixedStart-v0", "wrappers:make_mountain_car_fixed_start", 999),
     ("SafePilco/PendulumFixedStart-v0", "wrappers:make_pendulum_fixed_start", 200),
+    ("SafePilco/SafeSwimmer-v0", "swimmer:make_safe_swimmer", 1000),
 )
 
 #: every id this package registers

@@ -234,6 +234,32 @@ BUILTIN: dict[str, dict[str, Any]] = {
         },
     },
     "linear-cars": _LINEAR_CARS,
+    # gymnasium's MuJoCo Swimmer-v5 (optional extra [mujoco]); state
+    # [x, θ, φ1, φ2, ẋ, ẏ, θ̇, φ̇1, φ̇2], joint angles φ kept within ±95° (Safe-PILCO's swimmer).
+    "safe-swimmer": {
+        "name": "safe-swimmer",
+        "env": "SafePilco/SafeSwimmer-v0",
+        "horizon": 25,
+        "subs": 2,
+        "random_rollouts": 2,
+        "iterations": 12,
+        "normalize": True,
+        # gymnasium's reset noise is uniform on ±0.1: standard deviation 0.1 / √3
+        "initial_state": {"mean": [0.0] * 9, "std": [0.0577] * 9},
+        "controller": {"type": "rbf", "num_basis": 30, "max_action": [1.0, 1.0]},
+        # swim forward: a saturating cost pulling the tip to x = 1 m (width 1 m)
+        "cost": {"target": [1.0] + [0.0] * 8, "weights": [1.0] + [0.0] * 8},
+        "success": {"type": "final_cost", "steps": 5, "threshold": 0.2},
+        "safety": {
+            "enabled": True,
+            # |φ1|, |φ2| <= 95° = 1.6581 rad
+            "constraints": [
+                {"type": "box", "low": [-1.6581, -1.6581], "high": [1.6581, 1.6581], "dims": [2, 3]}
+            ],
+            "threshold": 0.2,
+            "penalty": 10.0,
+        },
+    },
     "linear-cars-unsafe": {
         **_LINEAR_CARS,
         "name": "linear-cars-unsafe",

@@ -19,6 +19,7 @@ EXPECTED = {
     "SafePilco/ObstacleNavigation-v0": 40,
     "SafePilco/MountainCarFixedStart-v0": 999,
     "SafePilco/PendulumFixedStart-v0": 200,
+    "SafePilco/SafeSwimmer-v0": 1000,
 }
 
 
@@ -43,6 +44,8 @@ def test_registering_again_is_silent() -> None:
 @pytest.mark.parametrize("env_id", sorted(set(EXPECTED) - {"SafePilco/MountainCarFixedStart-v0"}))
 def test_episodes_truncate_at_the_registered_horizon(env_id: str) -> None:
     # zero actions; the unicycle falls (and terminates) before 67 steps, so use its option
+    if "Swimmer" in env_id:
+        pytest.importorskip("mujoco", reason="the swimmer needs the optional extra [mujoco]")
     kwargs = {"terminate_on_fall": False} if "Unicycle" in env_id else {}
     env = gym.make(env_id, **kwargs)
     env.reset(seed=0)
