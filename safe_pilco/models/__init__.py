@@ -1,5 +1,6 @@
 """Dynamics models: Gaussian-process regression with exact moment matching."""
 
 from .mgpr import MGPR, FitResult
+from .sparse import SparseMGPR
 
-__all__ = ["MGPR", "FitResult"]
+__all__ = ["MGPR", "FitResult", "SparseMGPR"]

@@ -336,9 +336,7 @@ class MGPR(nn.Module):
     # ------------------------------------------------------------------------------ learning
     def log_marginal_likelihood(self) -> Tensor:
         """``(D,)`` log evidence ``log p(y_a | X, θ_a)`` (differentiable in the hyperparameters)."""
-        return self._log_evidence(
-            self._log_lengthscales, self._log_signal_variance, self._raw_noise
-        )
+        return self._log_evidence(*self._raw_parameters())
 
     def _log_evidence(self, log_ell: Tensor, log_sf2: Tensor, raw_noise: Tensor) -> Tensor:
         K = self._noisy_gram((-log_ell).exp(), log_sf2, self.noise_floor + raw_noise.exp())
@@ -402,7 +400,7 @@ class MGPR(nn.Module):
                 init = [
                     d + 0.5 * torch.randn(d.shape, generator=gen, dtype=d.dtype).to(d)
                     for d in defaults
-                ]
+                ] + self._restart_extra_parameters(gen)
             params = [p.clone().requires_grad_(True) for p in init]
             optimizer = torch.optim.LBFGS(
                 params,
@@ -417,7 +415,7 @@ class MGPR(nn.Module):
 
             def objective(params: list[Tensor] = params) -> Tensor:
                 obj = -self._log_evidence(*params)
-                return obj + self._curb(*params, log_x_std) if curb else obj
+                return obj + self._curb(*params[:3], log_x_std) if curb else obj
 
             def closure(
                 params: list[Tensor] = params,
@@ -466,12 +464,7 @@ class MGPR(nn.Module):
             raise NumericalError(
                 "MGPR.fit: every restart failed for some output: " + "; ".join(messages)
             )
-        best = objective.argmin(0)  # (D,)
-        outputs = torch.arange(self.output_dim, device=best.device)
-        with torch.no_grad():
-            for k, param in enumerate(self._raw_parameters()):
-                stacked = torch.stack([c[k] for c in candidates])  # (R, D, ...)
-                param.copy_(stacked[best, outputs])
+        best = self._keep_best(objective, candidates)
         self._cache_key = None
         with torch.no_grad():
             lml = self.log_marginal_likelihood().detach()
@@ -489,4 +482,22 @@ class MGPR(nn.Module):
         return result
 
     def _raw_parameters(self) -> list[nn.Parameter]:
+        """The fitted parameters; the first three are always ``log ℓ, log σ²_f, raw noise``."""
         return [self._log_lengthscales, self._log_signal_variance, self._raw_noise]
+
+    def _restart_extra_parameters(self, generator: torch.Generator | None) -> list[Tensor]:
+        """Starting values of the parameters after the first three, for a fresh restart."""
+        return []
+
+    def _keep_best(self, objective: Tensor, candidates: list[list[Tensor]]) -> Tensor:
+        """Write back the best restart for each output (they are independent); ``(D,)`` indices.
+
+        ``objective: (R, D)``, ``candidates[r]``: the parameters reached by restart ``r``.
+        """
+        best = objective.argmin(0)  # (D,)
+        outputs = torch.arange(self.output_dim, device=best.device)
+        with torch.no_grad():
+            for k, param in enumerate(self._raw_parameters()):
+                stacked = torch.stack([c[k] for c in candidates])  # (R, D, ...)
+                param.copy_(stacked[best, outputs])
+        return best
