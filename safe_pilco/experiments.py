@@ -40,6 +40,11 @@ DEFAULTS: dict[str, Any] = {
         "maxiter": 100,
         "noise_floor": 1e-6,
         "max_data": 0,
+        # "exact" (MGPR), "sparse" (FITC SparseMGPR with `inducing` points), or "auto": sparse
+        # once the data exceed `sparse_above` transitions
+        "type": "auto",
+        "inducing": 300,
+        "sparse_above": 1000,
     },
     "policy": {"maxiter": 50, "restarts": 1, "initial_restarts": 2},
     "success": {"type": "terminated", "steps": 10, "threshold": 0.2},
@@ -197,7 +202,8 @@ BUILTIN: dict[str, dict[str, Any]] = {
                 [0, 0, 0, 0, 0, 0, 0, 0, 1.44, 1.44],
             ],
         },
-        "model": {"max_data": 1500},
+        # PILCO's setting for this task: a sparse GP with 400 inducing inputs
+        "model": {"max_data": 1500, "inducing": 400},
         "success": {"type": "final_cost", "steps": 20, "threshold": 0.2},
     },
     "unicycle": {
@@ -472,6 +478,21 @@ def validate(config: dict[str, Any]) -> None:
         _is_int(model["max_data"]) and model["max_data"] >= 0,
         "model.max_data",
         "expected an integer >= 0 (0: no limit)",
+    )
+    _check(
+        model["type"] in ("auto", "exact", "sparse"),
+        "model.type",
+        f"expected 'auto', 'exact' or 'sparse', got {model['type']!r}",
+    )
+    _check(
+        _is_int(model["inducing"]) and model["inducing"] >= 1,
+        "model.inducing",
+        "expected an integer >= 1",
+    )
+    _check(
+        _is_int(model["sparse_above"]) and model["sparse_above"] >= 0,
+        "model.sparse_above",
+        "expected an integer >= 0",
     )
     pol = config["policy"]
     for key in ("maxiter", "restarts", "initial_restarts"):

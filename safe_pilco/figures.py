@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import copy
 import functools
 import json
 import math
@@ -1320,7 +1321,7 @@ def model_check(run: RunLike) -> FigureResult:
     """One-step predictions of the GP model on held-out transitions, with 2σ error bars.
 
     The run is restored from its checkpoint (on a temporary copy). The held-out transitions are
-    those of the last episode; an MGPR with the checkpoint's hyperparameters is conditioned on
+    those of the last episode; a GP of the same kind with the checkpoint's hyperparameters is conditioned on
     the transitions of all earlier episodes only (the checkpointed hyperparameters were fitted
     before the last episode was run, so the last episode is held out of both). Predicted
     increments ``x_{t+1} - x_t`` (mean ± 2σ including the observation noise) against the realised
@@ -1331,7 +1332,6 @@ def model_check(run: RunLike) -> FigureResult:
     """
     import torch
 
-    from .models import MGPR
     from .rollout import training_pairs
 
     run = _as_run(run)
@@ -1352,14 +1352,8 @@ def model_check(run: RunLike) -> FigureResult:
     limit = loop.config["model"]["max_data"]
     if limit and X.shape[0] > limit:
         X, Y = X[-limit:], Y[-limit:]
-    model = MGPR(
-        X,
-        Y,
-        loop.model.lengthscales.detach(),
-        loop.model.signal_variance.detach(),
-        loop.model.noise_variance.detach(),
-        noise_floor=loop.model.noise_floor,
-    )
+    model = copy.deepcopy(loop.model)  # same kind, hyperparameters (and inducing inputs)
+    model.set_data(X, Y)
     X_test, Y_test = training_pairs(loop.episodes[-1:], loop.normalizer, loop.features)
     with torch.no_grad():
         mean, var = model.predict(X_test)

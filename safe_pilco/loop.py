@@ -24,7 +24,7 @@ from .controllers import Controller, LinearController, RBFController
 from .costs import Cost, FeatureCost, NormalizedCost, QuadraticCost, SaturatingCost
 from .experiments import ConfigError, to_toml, validate
 from .features import StateFeatures, select
-from .models import MGPR
+from .models import MGPR, SparseMGPR
 from .pilco import PILCO
 from .risk import RiskEstimator
 from .rollout import Episode, controller_policy, random_policy, rollout, training_pairs
@@ -209,6 +209,8 @@ class LearningLoop:
                 "signal_variance": self.model.signal_variance.detach().numpy(),
                 "noise_variance": self.model.noise_variance.detach().numpy(),
             }
+            if isinstance(self.model, SparseMGPR):
+                checkpoint["model"]["inducing"] = self.model.inducing.detach().numpy()
         if self.controller is not None:
             checkpoint["controller"] = _arrays(self.controller.state_dict())
         if self.last_accepted is not None:
@@ -272,14 +274,18 @@ class LearningLoop:
         if "model" in arrays:
             X, Y = self._training_data()
             m = arrays["model"]
-            self.model = MGPR(
-                X,
-                Y,
-                torch.as_tensor(m["lengthscales"]),
-                torch.as_tensor(m["signal_variance"]),
-                torch.as_tensor(m["noise_variance"]),
-                noise_floor=self.config["model"]["noise_floor"],
-            )
+            hyper = {
+                "lengthscales": torch.as_tensor(m["lengthscales"]),
+                "signal_variance": torch.as_tensor(m["signal_variance"]),
+                "noise_variance": torch.as_tensor(m["noise_variance"]),
+            }
+            floor = self.config["model"]["noise_floor"]
+            if "inducing" in m:
+                self.model = SparseMGPR(
+                    X, Y, inducing=torch.as_tensor(m["inducing"]), noise_floor=floor, **hyper
+                )
+            else:
+                self.model = MGPR(X, Y, noise_floor=floor, **hyper)
         # Files of an episode that was being written when the run stopped are rewritten later;
         # the metrics, decisions and data files are regenerated from the checkpoint now.
         atomic_write_text(self.run.root / "metrics.csv", metrics_csv(self.rows))
@@ -296,6 +302,40 @@ class LearningLoop:
         if limit and X.shape[0] > limit:
             X, Y = X[-limit:], Y[-limit:]
         return X, Y
+
+    def _model_for(self, X: torch.Tensor, Y: torch.Tensor, index: int) -> MGPR:
+        """The dynamics GP for this iteration's data: the current one with new data, or a new one.
+
+        ``model.type = "exact"`` keeps :class:`MGPR`; ``"sparse"`` uses :class:`SparseMGPR` with
+        ``M = min(model.inducing, n)`` inducing inputs; ``"auto"`` switches to the sparse GP once
+        ``n > model.sparse_above``. A new model starts from the previous one's hyperparameters
+        (and inducing inputs, topped up with random data points when ``M`` grows).
+        """
+        spec = self.config["model"]
+        n = X.shape[0]
+        sparse = spec["type"] == "sparse" or (spec["type"] == "auto" and n > spec["sparse_above"])
+        old = self.model
+        wanted = min(spec["inducing"], n)
+        if old is not None and isinstance(old, SparseMGPR) == sparse:
+            if not sparse or old.num_inducing >= wanted:
+                old.set_data(X, Y)
+                return old
+        hyper: dict[str, Any] = {}
+        if old is not None:
+            hyper = {
+                "lengthscales": old.lengthscales.detach(),
+                "signal_variance": old.signal_variance.detach(),
+                "noise_variance": old.noise_variance.detach(),
+            }
+        floor = spec["noise_floor"]
+        if not sparse:
+            return MGPR(X, Y, noise_floor=floor, **hyper)
+        gen = torch.Generator().manual_seed(self._seed(index, 5))
+        inducing = X[torch.randperm(n, generator=gen)[:wanted]]
+        if isinstance(old, SparseMGPR):
+            keep = old.inducing.detach()
+            inducing = torch.cat([keep, inducing[: wanted - keep.shape[0]]])
+        return SparseMGPR(X, Y, inducing=inducing, noise_floor=floor, **hyper)
 
     def run_all(self) -> list[dict[str, Any]]:
         """Run (or continue) the loop to the configured number of episodes."""
@@ -359,10 +399,7 @@ class LearningLoop:
             self.controller = self._new_controller()
         X, Y = self._training_data()
         t0 = time.perf_counter()
-        if self.model is None:
-            self.model = MGPR(X, Y, noise_floor=cfg["model"]["noise_floor"])
-        else:
-            self.model.set_data(X, Y)
+        self.model = self._model_for(X, Y, index)
         fit = self.model.fit(
             restarts=cfg["model"]["restarts"],
             maxiter=cfg["model"]["maxiter"],
@@ -417,6 +454,11 @@ class LearningLoop:
             "policy_seconds": round(t2 - t1, 3),
             "log_evidence": round(float(fit.log_marginal_likelihood.sum()), 3),
             "num_data": int(X.shape[0]),
+            "model_type": (
+                f"sparse-{self.model.num_inducing}"
+                if isinstance(self.model, SparseMGPR)
+                else "exact"
+            ),
         }
         if risk is not None:
             extra["predicted_risk"] = round(float(risk.total), 6)

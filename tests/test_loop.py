@@ -118,3 +118,22 @@ def test_unknown_config_key_is_named() -> None:
         load_experiment("mountain-car", ["policy.max_iter=3"])
     with pytest.raises(ConfigError, match="horizon"):
         load_experiment("mountain-car", ["horizon=-1"])
+
+
+def test_auto_model_switches_to_the_sparse_gp_and_resumes_it(tmp_path: Path) -> None:
+    # 2 random episodes of 6 steps: n = 12 at the first learned episode, 18 at the second
+    config = load_experiment(
+        "mountain-car",
+        [*TINY, "iterations=2", "model.sparse_above=15", "model.inducing=8"],
+    )
+    run_experiment(config, tmp_path / "run", progress=lambda _m: None)
+    rows = read_metrics(tmp_path / "run")
+    assert [r["model_type"] for r in rows] == ["", "", "exact", "sparse-8"]
+    model = load_npz(tmp_path / "run" / "checkpoint" / "model.npz")
+    assert model["inducing"].shape == (8, 3)  # (M, state + action)
+    from safe_pilco.loop import load_run
+    from safe_pilco.models import SparseMGPR
+
+    loop = load_run(tmp_path / "run")
+    assert isinstance(loop.model, SparseMGPR)
+    np.testing.assert_array_equal(loop.model.inducing.detach().numpy(), model["inducing"])
