@@ -8,7 +8,12 @@ its own. ``torch`` is the pure-torch moment-matching path, ``fused`` the C++ ker
 ones measured on this kind of machine (issue 2).
 
     python benchmarks/bench_propagation.py [--sizes 100 300 1000] [--paths torch fused]
-        [--repeats 5] [--threads 2] [--out FILE]
+        [--models exact sparse-300] [--horizons 20 40 80] [--repeats 5] [--threads 2]
+        [--out FILE]
+
+``--models sparse-M`` times the FITC sparse GP (:class:`~safe_pilco.models.SparseMGPR`) with
+``M`` inducing inputs drawn from the data (sizes below ``M`` are skipped); ``factorise_s`` in the
+JSON is the one-off cost of the posterior factorisation (``O(n M²)`` sparse, ``O(n³)`` exact).
 
 Prints a table and writes JSON (default ``benchmarks/results/propagation.json``).
 """
@@ -28,11 +33,14 @@ from pathlib import Path
 REFERENCE_TF = {100: (0.28, 0.9), 300: (1.5, 2.1), 1000: (22.8, 14.3)}
 
 
-def measure(n: int, repeats: int, threads: int, horizon: int, path: str) -> dict[str, float]:
+def measure(
+    n: int, repeats: int, threads: int, horizon: int, path: str, model_kind: str = "exact"
+) -> dict[str, float | int | str]:
     import torch
 
     import safe_pilco.moments.se as se
     from safe_pilco import MGPR, PILCO, RBFController, SaturatingCost
+    from safe_pilco.models import SparseMGPR
     from safe_pilco.moments.fused import fused_available
 
     torch.set_num_threads(threads)
@@ -45,19 +53,23 @@ def measure(n: int, repeats: int, threads: int, horizon: int, path: str) -> dict
     Y = 0.1 * torch.sin(X[:, :D] + X[:, D:]) + 0.01 * torch.randn(
         n, D, generator=gen, dtype=torch.float64
     )
-    model = MGPR(
-        X,
-        Y,
-        lengthscales=torch.full((D + F,), 1.5),
-        signal_variance=torch.full((D,), 0.01),
-        noise_variance=torch.full((D,), 1e-4),
-    )
+    hyper = {
+        "lengthscales": torch.full((D + F,), 1.5),
+        "signal_variance": torch.full((D,), 0.01),
+        "noise_variance": torch.full((D,), 1e-4),
+    }
+    if model_kind == "exact":
+        model = MGPR(X, Y, **hyper)
+    else:  # "sparse-M": FITC with M inducing inputs drawn from the data
+        model = SparseMGPR(X, Y, int(model_kind.split("-")[1]), **hyper)
     controller = RBFController(D, F, 50, max_action=1.0, generator=gen)
     cost = SaturatingCost(torch.ones(D), torch.eye(D))
     pilco = PILCO(
         model, controller, cost, horizon, torch.zeros(D), 0.01 * torch.eye(D, dtype=torch.float64)
     )
+    t_factor = time.perf_counter()
     model.posterior_terms()  # the factorisation is cached across objective evaluations
+    t_factor = time.perf_counter() - t_factor
 
     def once() -> float:
         controller.zero_grad()
@@ -71,7 +83,10 @@ def measure(n: int, repeats: int, threads: int, horizon: int, path: str) -> dict
     peak_gib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     return {
         "n": n,
+        "model": model_kind,
+        "horizon": horizon,
         "path": path,
+        "factorise_s": t_factor,
         "median_s": times[len(times) // 2],
         "min_s": times[0],
         "peak_rss_gib": peak_gib,
@@ -96,38 +111,53 @@ def main() -> None:
         choices=["torch", "fused"],
         help="moment-matching kernels to time (default: both)",
     )
+    parser.add_argument(
+        "--models",
+        nargs="+",
+        default=["exact"],
+        help="'exact' and/or 'sparse-M' (FITC with M inducing inputs), e.g. sparse-300",
+    )
+    parser.add_argument(
+        "--horizons", type=int, nargs="+", help="several horizons (overrides --horizon)"
+    )
     parser.add_argument("--worker", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--path", default="torch", help=argparse.SUPPRESS)
+    parser.add_argument("--model", default="exact", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker is not None:
-        row = measure(args.worker, args.repeats, args.threads, args.horizon, args.path)
+        row = measure(args.worker, args.repeats, args.threads, args.horizon, args.path, args.model)
         print(json.dumps(row))
         return
+    for kind in args.models:
+        if kind != "exact" and not (kind.startswith("sparse-") and kind[7:].isdigit()):
+            parser.error(f"--models: expected 'exact' or 'sparse-M', got {kind!r}")
     rows = []
-    for n in args.sizes:
-        for path in args.paths:
-            cmd = [sys.executable, __file__, "--worker", str(n), "--path", path]
-            cmd += ["--repeats", str(args.repeats), "--threads", str(args.threads)]
-            cmd += ["--horizon", str(args.horizon)]
-            out = subprocess.run(cmd, check=True, capture_output=True, text=True)
-            rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
+    for horizon in args.horizons or [args.horizon]:
+        for kind in args.models:
+            for n in args.sizes:
+                if kind != "exact" and int(kind[7:]) > n:
+                    continue
+                for path in args.paths:
+                    cmd = [sys.executable, __file__, "--worker", str(n), "--path", path]
+                    cmd += ["--repeats", str(args.repeats), "--threads", str(args.threads)]
+                    cmd += ["--horizon", str(horizon), "--model", kind]
+                    out = subprocess.run(cmd, check=True, capture_output=True, text=True)
+                    rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
     import torch
 
+    print(f"expected_cost() + backward, D=4, F=1, RBF 50, float64, {args.threads} threads")
     print(
-        f"expected_cost() + backward, D=4, F=1, RBF 50, T={args.horizon}, float64, "
-        f"{args.threads} threads"
-    )
-    print(
-        f"{'n':>6} {'kernel':>7} {'median s':>9} {'min s':>7} {'peak GiB':>9} {'TF s':>6} "
-        f"{'speed-up':>9}"
+        f"{'model':>10} {'T':>4} {'n':>6} {'kernel':>7} {'median s':>9} {'min s':>7} "
+        f"{'peak GiB':>9} {'TF s':>6} {'speed-up':>9}"
     )
     for row in rows:
-        ref = REFERENCE_TF.get(row["n"])
+        ref = REFERENCE_TF.get(row["n"]) if row["horizon"] == 40 else None
         ratio = f"{ref[0] / row['median_s']:.1f}x" if ref else "-"
         ref_s = f"{ref[0]:.2f}" if ref else "-"
         print(
-            f"{row['n']:>6} {row['path']:>7} {row['median_s']:>9.3f} {row['min_s']:>7.3f} "
-            f"{row['peak_rss_gib']:>9.2f} {ref_s:>6} {ratio:>9}"
+            f"{row['model']:>10} {row['horizon']:>4} {row['n']:>6} {row['path']:>7} "
+            f"{row['median_s']:>9.3f} {row['min_s']:>7.3f} {row['peak_rss_gib']:>9.2f} "
+            f"{ref_s:>6} {ratio:>9}"
         )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     meta = {
@@ -135,7 +165,8 @@ def main() -> None:
         "python": platform.python_version(),
         "machine": platform.machine(),
         "threads": args.threads,
-        "horizon": args.horizon,
+        "horizons": args.horizons or [args.horizon],
+        "models": args.models,
         "repeats": args.repeats,
         "reference_tf_s_gib": {str(k): v for k, v in REFERENCE_TF.items()},
     }

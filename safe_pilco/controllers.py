@@ -14,6 +14,7 @@ matching for the RBF network) and the squashed moments are then exact for that G
 from __future__ import annotations
 
 import abc
+import copy
 from collections.abc import Callable
 
 import torch
@@ -60,6 +61,56 @@ class Controller(nn.Module, abc.ABC):
                 )
             check_positive(e, "max_action")
             self.register_buffer("max_action", e.to(torch.float64))
+
+    #: ``R`` for a batch of ``R`` controllers (independent restarts, see :meth:`batched`), else
+    #: ``None``. A batched controller's parameters carry a leading ``(R,)`` dimension and its
+    #: inputs a leading ``R`` dimension: ``x: (R, ..., D)``.
+    batch_size: int | None = None
+
+    def batched(self, restarts: int, generator: torch.Generator | None = None) -> Controller:
+        """A batch of ``restarts`` independent copies: the first with this controller's
+        parameters, the others drawn by :meth:`randomize` (in order, from ``generator``)."""
+        if self.batch_size is not None:
+            raise ValueError("batched: the controller is already a batch")
+        if int(restarts) != restarts or restarts < 1:
+            raise ValueError(f"restarts: expected an integer >= 1, got {restarts}")
+        draws = [self.state_dict()]
+        scratch = copy.deepcopy(self)
+        for _ in range(1, restarts):
+            scratch.randomize(generator)
+            draws.append(copy.deepcopy(scratch.state_dict()))
+        out = copy.deepcopy(self)
+        names = {name for name, _ in self.named_parameters()}
+        for name in names:
+            stacked = torch.stack([d[name].detach() for d in draws])
+            setattr(out, name, nn.Parameter(stacked))
+        out.batch_size = int(restarts)
+        return out
+
+    def select(self, index: int) -> dict[str, Tensor]:
+        """The state dict of restart ``index`` of a batched controller (unbatched shapes)."""
+        if self.batch_size is None:
+            raise ValueError("select: the controller is not a batch (see batched())")
+        names = {name for name, _ in self.named_parameters()}
+        return {
+            k: (v[index] if k in names else v).detach().clone()
+            for k, v in self.state_dict().items()
+        }
+
+    def _aligned(self, param: Tensor, x: Tensor, core_dims: int) -> Tensor:
+        """``param`` viewed to broadcast against ``x: (R, ..., core)``: ``(R, 1, ..., *param[1:])``.
+
+        ``core_dims`` is the number of trailing (non-batch) dimensions of ``x``.
+        """
+        if self.batch_size is None:
+            return param
+        extra = x.dim() - core_dims - 1
+        if extra < 0 or x.shape[0] not in (1, self.batch_size):
+            raise ValueError(
+                f"x: a batch of {self.batch_size} controllers expects inputs (R = "
+                f"{self.batch_size}, ..., {self.state_dim}), got {tuple(x.shape)}"
+            )
+        return param.reshape(param.shape[0], *([1] * extra), *param.shape[1:])
 
     @abc.abstractmethod
     def pre_squash(self, x: Tensor) -> Tensor:
@@ -148,13 +199,18 @@ class LinearController(Controller):
             self.bias.zero_()
 
     def pre_squash(self, x: Tensor) -> Tensor:
-        return x @ self.weight.T + self.bias
+        W = self._aligned(self.weight, x, 1)
+        return (W @ x[..., None]).squeeze(-1) + self._aligned(self.bias, x, 1)
 
     def _pre_squash_moments(self) -> MomentFn:
-        W, b = self.weight, self.bias
-
         def linear(mean: Tensor, cov: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-            return mean @ W.T + b, W @ cov @ W.T, W.T.expand(*mean.shape[:-1], *W.T.shape)
+            W, b = self._aligned(self.weight, mean, 1), self._aligned(self.bias, mean, 1)
+            W_t = W.transpose(-1, -2)
+            return (
+                (W @ mean[..., None]).squeeze(-1) + b,
+                W @ cov @ W_t,
+                W_t.expand(*mean.shape[:-1], *W_t.shape[-2:]),
+            )
 
         return linear
 
@@ -216,14 +272,15 @@ class RBFController(Controller):
             self.log_lengthscales.zero_()
 
     def _terms(self) -> SETerms:
-        inv_ell = self.log_lengthscales.neg().exp()  # (F, D)
+        """The network as a GP mean; with a batch, every tensor has a leading ``(R,)``."""
+        inv_ell = self.log_lengthscales.neg().exp()  # ([R,] F, D)
         log_sf2 = torch.zeros_like(inv_ell[..., 0])
         K = se_ard_kernel(self.centres, self.centres, inv_ell, log_sf2)
         eye = torch.eye(self.num_basis, dtype=K.dtype, device=K.device)
         chol, _ = jittered_cholesky(
             K + RBF_NOISE_VARIANCE * eye, name="RBF controller kernel matrix"
         )
-        beta = torch.cholesky_solve(self.targets.T[..., None], chol).squeeze(-1)  # (F, N)
+        beta = torch.cholesky_solve(self.targets.transpose(-1, -2)[..., None], chol).squeeze(-1)
         return SETerms(
             inputs=self.centres,
             inv_lengthscales=inv_ell,
@@ -232,17 +289,33 @@ class RBFController(Controller):
             inv_k=None,
         )
 
+    def _terms_for(self, terms: SETerms, x: Tensor) -> SETerms:
+        """``terms`` with the batch dimension aligned to ``x: (R, ..., D)`` (unbatched: as is)."""
+        if self.batch_size is None:
+            return terms
+        return SETerms(
+            inputs=self._aligned(terms.inputs, x, 1),
+            inv_lengthscales=self._aligned(terms.inv_lengthscales, x, 1),
+            log_signal_variance=self._aligned(terms.log_signal_variance, x, 1),
+            beta=self._aligned(terms.beta, x, 1),
+            inv_k=None,
+        )
+
     def pre_squash(self, x: Tensor) -> Tensor:
-        terms = self._terms()
+        terms = self._terms_for(self._terms(), x)
         k = se_ard_kernel(
-            x[..., None, :], self.centres, terms.inv_lengthscales, terms.log_signal_variance
+            x[..., None, :], terms.inputs, terms.inv_lengthscales, terms.log_signal_variance
         )
         return (k[..., 0, :] * terms.beta).sum(-1)
 
     def _pre_squash_moments(self) -> MomentFn:
         terms = self._terms()
+        aligned: dict[int, SETerms] = {}  # by the number of batch dims of the input
 
         def rbf(mean: Tensor, cov: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-            return se_moment_match_factor(mean, cov, terms)
+            key = mean.dim()
+            if key not in aligned:
+                aligned[key] = self._terms_for(terms, mean)
+            return se_moment_match_factor(mean, cov, aligned[key])
 
         return rbf

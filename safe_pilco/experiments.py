@@ -46,7 +46,8 @@ DEFAULTS: dict[str, Any] = {
         "inducing": 300,
         "sparse_above": 1000,
     },
-    "policy": {"maxiter": 50, "restarts": 1, "initial_restarts": 2},
+    # batched: optimise the restarts together in one batched propagation (PILCO.optimize_policy)
+    "policy": {"maxiter": 50, "restarts": 1, "initial_restarts": 2, "batched": False},
     "success": {"type": "terminated", "steps": 10, "threshold": 0.2},
     # Safe-PILCO: constraints (g(x) <= 0 safe, raw state units) and the accept/reject rule.
     # Each constraint is a table: {type = "box", low = [...], high = [...], dims = [...],
@@ -497,6 +498,7 @@ def validate(config: dict[str, Any]) -> None:
     pol = config["policy"]
     for key in ("maxiter", "restarts", "initial_restarts"):
         _check(_is_int(pol[key]) and pol[key] >= 1, f"policy.{key}", "expected an integer >= 1")
+    _check(isinstance(pol["batched"], bool), "policy.batched", "expected true or false")
     safety = config["safety"]
     _check(isinstance(safety["enabled"], bool), "safety.enabled", "expected true or false")
     if safety["enabled"]:

@@ -425,6 +425,7 @@ class LearningLoop:
                 decrease=self.safety["decrease"],
                 relax_below=self.safety["relax_below"],
                 max_attempts=self.safety["max_attempts"],
+                batched=cfg["policy"]["batched"],
             )
             safe.last_accepted = self.last_accepted
             decision = safe.optimize_policy(
@@ -436,7 +437,10 @@ class LearningLoop:
             searched = f"{decision.attempts} attempt(s), candidate risks {risks}"
         else:
             search = pilco.optimize_policy(
-                maxiter=cfg["policy"]["maxiter"], restarts=restarts, seed=self._seed(index, 4)
+                maxiter=cfg["policy"]["maxiter"],
+                restarts=restarts,
+                seed=self._seed(index, 4),
+                batched=cfg["policy"]["batched"],
             )
             searched = f"{search.evaluations} evaluations"
         t2 = time.perf_counter()

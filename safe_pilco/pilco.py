@@ -199,7 +199,9 @@ class PILCO:
 
         Returns:
             means ``(..., T+1, D)`` and covs ``(..., T+1, D, D)`` for ``t = 0..T`` (index 0 is the
-            initial distribution). Raises :class:`NumericalError` if the prediction is not finite.
+            initial distribution); with a batch of ``R`` controllers (:meth:`Controller.batched`)
+            ``(R, ..., T+1, D)`` and ``(R, ..., T+1, D, D)``. Raises :class:`NumericalError` if the
+            prediction is not finite.
         """
         steps = self.horizon if horizon is None else int(horizon)
         try:
@@ -208,6 +210,10 @@ class PILCO:
             raise NumericalError(f"PILCO.propagate: the controller failed: {exc}") from exc
         model_terms = self.model.posterior_terms()
         mean, cov = self.initial_mean, self.initial_cov
+        R = self.controller.batch_size
+        if R is not None:  # a batch of controllers: every one from every initial distribution
+            mean = mean.expand(R, *mean.shape)
+            cov = cov.expand(R, *cov.shape)
         means, covs = [mean], [cov]
         for t in range(steps):
             try:
@@ -266,12 +272,20 @@ class PILCO:
         seed: int | None = None,
         verbose: bool = False,
         objective: Callable[[], Tensor] | None = None,
+        batched: bool = False,
     ) -> PolicyResult:
         """Minimise the expected cost over the controller's parameters with L-BFGS.
 
-        ``objective`` replaces the default objective (``expected_cost().mean()``), e.g. by a
-        penalised one (:class:`~safe_pilco.safe.SafePILCO`); it must return a scalar and may raise
-        :class:`NumericalError`.
+        ``objective`` replaces the default objective (``expected_cost()``), e.g. by a penalised
+        one (:class:`~safe_pilco.safe.SafePILCO`); it returns one value per initial distribution
+        ``(...)`` (a scalar is fine), averaged here, and may raise :class:`NumericalError`.
+
+        ``batched=True`` optimises the restarts together: a batch of ``restarts`` controllers
+        (:meth:`Controller.batched`, restart 0 from the current parameters) is propagated in one
+        pass and L-BFGS minimises the sum of the restarts' objectives (they are independent, so
+        the gradient of the sum holds each restart's own gradient; the line search is shared).
+        The objective then returns ``(R, ...)``. The best restart is kept as in the sequential
+        mode; a non-finite trial point makes the shared line search back off.
 
         The gradient flows through the whole propagation (autograd). Restart 0 starts from the
         current parameters, later restarts from ``controller.randomize()``. The restart with the
@@ -284,6 +298,8 @@ class PILCO:
             raise ValueError(f"maxiter, restarts: expected >= 1, got {maxiter}, {restarts}")
         start = time.perf_counter()
         gen = torch.Generator().manual_seed(seed) if seed is not None else None
+        if batched and restarts > 1:
+            return self._optimize_batched(maxiter, restarts, gen, objective, start, verbose)
         best_state: dict[str, Tensor] | None = None
         best_cost, best_index = math.inf, -1
         restart_costs: list[float] = []
@@ -320,11 +336,64 @@ class PILCO:
         logger.info("%s", result)
         return result
 
-    def _objective_or_none(self, objective: Callable[[], Tensor] | None = None) -> Tensor | None:
+    def _optimize_batched(
+        self,
+        maxiter: int,
+        restarts: int,
+        gen: torch.Generator | None,
+        objective: Callable[[], Tensor] | None,
+        start: float,
+        verbose: bool,
+    ) -> PolicyResult:
+        single = self.controller
+        batch = single.batched(restarts, gen)
+        self.controller = batch
         try:
-            value = objective() if objective is not None else self.expected_cost().mean()
+            _, count, problem = self._lbfgs_restart(maxiter, objective)
+            with torch.no_grad():
+                per_restart = self._per_restart(objective)
+        finally:
+            self.controller = single
+        costs = [math.inf] * restarts
+        if per_restart is not None:
+            costs = [c if math.isfinite(c) else math.inf for c in per_restart.tolist()]
+        messages = [] if problem is None else [f"batched restarts: {problem} (backed off)"]
+        best = min(range(restarts), key=lambda r: costs[r])
+        if not math.isfinite(costs[best]):
+            raise NumericalError(
+                "PILCO.optimize_policy: every batched restart failed: " + "; ".join(messages)
+            )
+        if verbose:
+            print(f"  batched policy restarts: expected costs {costs}")
+        single.load_state_dict(batch.select(best))
+        result = PolicyResult(
+            expected_cost=costs[best],
+            restart_costs=costs,
+            best_restart=best,
+            evaluations=count,
+            seconds=time.perf_counter() - start,
+            messages=messages,
+        )
+        logger.info("%s", result)
+        return result
+
+    def _per_restart(self, objective: Callable[[], Tensor] | None = None) -> Tensor | None:
+        """The objective averaged over the initial distributions: a scalar, or ``(R,)`` for a
+        batch of ``R`` controllers; ``None`` when it cannot be evaluated."""
+        try:
+            value = objective() if objective is not None else self.expected_cost()
         except (NumericalError, torch.linalg.LinAlgError):
             return None
+        if self.controller.batch_size is None:
+            return value.mean()
+        return value.reshape(self.controller.batch_size, -1).mean(-1)
+
+    def _objective_or_none(self, objective: Callable[[], Tensor] | None = None) -> Tensor | None:
+        """The scalar that L-BFGS minimises (the sum over a batch of restarts), or ``None``."""
+        value = self._per_restart(objective)
+        if value is None:
+            return None
+        value = value.sum()
         return value if bool(torch.isfinite(value)) else None
 
     def _lbfgs_restart(

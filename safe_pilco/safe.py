@@ -81,6 +81,8 @@ class SafePILCO:
         max_attempts: optimisations per call before giving up.
         backup: parameters (a ``state_dict``) of a controller that may be run when no candidate
             has ever been accepted.
+        batched: optimise the restarts of the first attempt as one batch
+            (``PILCO.optimize_policy(batched=True)``).
     """
 
     def __init__(
@@ -95,7 +97,9 @@ class SafePILCO:
         relax_below: float = 0.25,
         max_attempts: int = 5,
         backup: dict[str, Tensor] | None = None,
+        batched: bool = False,
     ) -> None:
+        self.batched = bool(batched)
         if not (0.0 < threshold < 1.0):
             raise ValueError(f"threshold: expected 0 < ε < 1, got {threshold}")
         if not (penalty > 0.0 and math.isfinite(penalty)):
@@ -115,12 +119,15 @@ class SafePILCO:
         self.backup = None if backup is None else copy.deepcopy(backup)
         self.last_accepted: dict[str, Tensor] | None = None
 
-    def objective(self, penalty: float | None = None) -> Tensor:
-        """``mean over initial distributions of (J + λ · risk)`` from one propagation."""
+    def objective(self, penalty: float | None = None, *, reduce: bool = True) -> Tensor:
+        """``J + λ · risk`` from one propagation, averaged over the initial distributions
+        (``reduce=False``: one value per initial distribution, and per restart of a batched
+        controller)."""
         lam = self.penalty if penalty is None else penalty
         means, covs = self.pilco.propagate()
         risk = self.risk_estimator.trajectory_risk(means, covs).penalty
-        return (self.pilco.trajectory_cost(means, covs) + lam * risk).mean()
+        value = self.pilco.trajectory_cost(means, covs) + lam * risk
+        return value.mean() if reduce else value
 
     def evaluate(self) -> tuple[float, list[float], float]:
         """Predicted ``(risk, per-constraint risk, expected cost)`` of the current controller."""
@@ -146,7 +153,8 @@ class SafePILCO:
                     maxiter,
                     restarts if attempt == 1 else 1,
                     seed=None if seed is None else seed + attempt,
-                    objective=lambda lam=lam: self.objective(lam),
+                    objective=lambda lam=lam: self.objective(lam, reduce=False),
+                    batched=self.batched,
                 )
                 risk, per_k, cost = self.evaluate()
             except NumericalError as exc:

@@ -137,3 +137,13 @@ def test_auto_model_switches_to_the_sparse_gp_and_resumes_it(tmp_path: Path) -> 
     loop = load_run(tmp_path / "run")
     assert isinstance(loop.model, SparseMGPR)
     np.testing.assert_array_equal(loop.model.inducing.detach().numpy(), model["inducing"])
+
+
+def test_batched_policy_restarts_run_in_the_loop(tmp_path: Path) -> None:
+    config = load_experiment(
+        "mountain-car", [*TINY, "iterations=1", "policy.initial_restarts=3", "policy.batched=true"]
+    )
+    rows = run_experiment(config, tmp_path / "run", progress=lambda _m: None)
+    assert rows[-1]["kind"] == "learned" and np.isfinite(rows[-1]["predicted_cost"])
+    ctrl = load_npz(tmp_path / "run" / "checkpoint" / "controller.npz")
+    assert ctrl["centres"].shape == (5, 2)  # a single (unbatched) controller is kept

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 
 import pytest
@@ -310,3 +311,128 @@ def test_non_finite_controller_parameters_raise_numerical_error_not_linalg_error
     with pytest.raises(NumericalError):
         pilco.expected_cost()
     assert pilco._objective_or_none() is None
+
+
+# ------------------------------------------------------------------------ batched restarts
+def _looped_costs(pilco, batch):
+    out = []
+    single = pilco.controller
+    for r in range(batch.batch_size):
+        c = copy.deepcopy(single)
+        c.load_state_dict(batch.select(r))
+        pilco.controller = c
+        out.append(pilco.expected_cost())
+    pilco.controller = single
+    return torch.stack(out)
+
+
+@pytest.mark.parametrize("family", ["linear", "rbf"])
+def test_batched_controllers_match_the_loop_in_value_and_gradient(make_mgpr, family):
+    gen = torch.Generator().manual_seed(3)
+    ctrl = (
+        LinearController(2, 1, 1.5, generator=gen)
+        if family == "linear"
+        else RBFController(2, 1, 6, 1.5, generator=gen)
+    )
+    # two initial distributions: the batch of controllers sees both
+    pilco = _pilco(
+        make_mgpr,
+        ctrl,
+        horizon=3,
+        m0=torch.tensor([[0.3, -0.2], [-0.1, 0.4]], dtype=DT),
+    )
+    batch = ctrl.batched(3, torch.Generator().manual_seed(9))
+    assert batch.batch_size == 3 and ctrl.batch_size is None
+    pilco.controller = batch
+    value = pilco.expected_cost()
+    pilco.controller = ctrl
+    assert value.shape == (3, 2)
+    looped = _looped_costs(pilco, batch)
+    torch.testing.assert_close(value, looped, rtol=1e-12, atol=1e-12)
+    # the gradient of the sum holds each restart's own gradient
+    weights = torch.tensor([[1.0, 2.0], [0.5, -1.0], [3.0, 0.25]], dtype=DT)
+    grads = torch.autograd.grad((value * weights).sum(), list(batch.parameters()))
+    for r in range(3):
+        c = copy.deepcopy(ctrl)
+        c.load_state_dict(batch.select(r))
+        pilco.controller = c
+        own = torch.autograd.grad((pilco.expected_cost() * weights[r]).sum(), list(c.parameters()))
+        for g_batch, g_own in zip(grads, own, strict=True):
+            torch.testing.assert_close(g_batch[r], g_own, rtol=1e-10, atol=1e-12)
+    pilco.controller = ctrl
+    # restart 0 of the batch is the controller itself; batched actions match the loop too
+    for name, p in ctrl.named_parameters():
+        torch.testing.assert_close(dict(batch.named_parameters())[name][0], p)
+    x = torch.randn(3, 5, 2, generator=gen, dtype=DT)
+    for r in range(3):
+        c = copy.deepcopy(ctrl)
+        c.load_state_dict(batch.select(r))
+        torch.testing.assert_close(batch(x)[r], c(x[r]), rtol=1e-12, atol=1e-12)
+
+
+def test_batched_restarts_start_where_sequential_restarts_start():
+    pilco = _toy_linear_system()
+    batch = pilco.controller.batched(3, torch.Generator().manual_seed(4))
+    seq = copy.deepcopy(pilco.controller)
+    gen = torch.Generator().manual_seed(4)
+    for r in range(3):
+        if r > 0:
+            seq.randomize(gen)
+        torch.testing.assert_close(batch.select(r)["weight"], seq.weight.detach())
+
+
+def test_optimize_policy_batched_keeps_the_best_restart_and_finds_the_gain():
+    pilco = _toy_linear_system()
+    result = pilco.optimize_policy(maxiter=30, restarts=3, seed=1, batched=True)
+    assert pilco.controller.batch_size is None
+    assert len(result.restart_costs) == 3
+    assert result.expected_cost == min(result.restart_costs)
+    with torch.no_grad():
+        after = float(pilco.expected_cost())
+    assert after == pytest.approx(result.expected_cost, rel=1e-12, abs=0)
+    assert result.expected_cost < 0.01
+    assert float(pilco.controller.weight.detach()) == pytest.approx(-2.0, abs=0.1)
+
+
+def test_batched_api_errors():
+    ctrl = LinearController(2, 1)
+    with pytest.raises(ValueError, match="restarts"):
+        ctrl.batched(0)
+    with pytest.raises(ValueError, match="not a batch"):
+        ctrl.select(0)
+    batch = ctrl.batched(2)
+    with pytest.raises(ValueError, match="already a batch"):
+        batch.batched(2)
+    with pytest.raises(ValueError, match=r"x: a batch of 2 controllers"):
+        batch(torch.zeros(3, 2, dtype=DT))
+
+
+def test_float32_opt_in_matches_float64(make_mgpr):
+    """The documented float32 accuracy (README): measured 1.8e-4 relative error in the expected
+    cost and 1.0e-2 in the gradient (the RBF policy's (K + 1e-4 I)⁻¹ is ill-conditioned);
+    asserted with some margin."""
+    results = {}
+    for dtype in (torch.float64, torch.float32):
+        model = make_mgpr(n=40, E=3, D=2, seed=2)
+        X, Y = model.X.to(dtype), model.Y.to(dtype)
+        m32 = MGPR(
+            X,
+            Y,
+            model.lengthscales.detach().to(dtype),
+            model.signal_variance.detach().to(dtype),
+            model.noise_variance.detach().to(dtype),
+            noise_floor=model.noise_floor,
+        )
+        # the same parameters in both precisions (random draws differ between dtypes)
+        ctrl = RBFController(2, 1, 8, 1.5, generator=torch.Generator().manual_seed(1)).to(dtype)
+        cost = SaturatingCost(torch.zeros(2, dtype=dtype), torch.tensor([1.0, 2.0], dtype=dtype))
+        m0 = torch.tensor([0.3, -0.2], dtype=dtype)
+        pilco = PILCO(m32, ctrl, cost, 10, m0, 0.05 * torch.eye(2, dtype=dtype))
+        value = pilco.expected_cost()
+        assert value.dtype == dtype
+        grad = torch.autograd.grad(value, list(ctrl.parameters()))
+        results[dtype] = (value.double(), torch.cat([g.double().flatten() for g in grad]))
+    v64, g64 = (t.detach() for t in results[torch.float64])
+    v32, g32 = (t.detach() for t in results[torch.float32])
+    assert abs(float(v32 - v64)) <= 1e-3 * abs(float(v64))
+    assert float((g32 - g64).norm()) <= 3e-2 * float(g64.norm())
