@@ -264,8 +264,9 @@ class RBFController(Controller):
         with torch.no_grad():
             eigval, eigvec = torch.linalg.eigh(self.initial_cov)
             root = eigvec * eigval.clamp_min(0.0).sqrt()
+            # draws on the CPU (the generator's device), then moved to the parameters' device
             z = torch.randn(self.centres.shape, generator=generator, dtype=self.centres.dtype)
-            self.centres.copy_(self.initial_mean + z @ root.T)
+            self.centres.copy_(self.initial_mean + z.to(root) @ root.T)
             self.targets.copy_(
                 0.1 * torch.randn(self.targets.shape, generator=generator, dtype=self.targets.dtype)
             )
