@@ -8,6 +8,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from .figures import add_figures_command
+from .sweep import add_sweep_commands
 
 DEFAULT_EXPERIMENT = "mountain-car"
 
@@ -103,6 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     demo.set_defaults(func=_demo)
     add_figures_command(sub)
+    add_sweep_commands(sub)
     return parser
 
 
