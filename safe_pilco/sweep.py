@@ -386,7 +386,7 @@ def execute_member(run_dir: str, config: dict[str, Any], log_path: str) -> dict[
                         )
                 run_experiment(config, path, progress=lambda m: log.write(m + "\n"))
                 status, error = "done", ""
-        except Exception as exc:
+        except (Exception, SystemExit) as exc:
             status = "failed"
             error = _tail(traceback.format_exc())
             log.write(traceback.format_exc())
@@ -460,6 +460,8 @@ def _local_backend(
                         "status": "failed",
                         "error": "the worker process died (killed, or out of memory)",
                     }
+                except Exception as exc:  # e.g. a result that could not be sent back
+                    result = {"status": "failed", "error": f"{type(exc).__name__}: {exc}"}
                 finished(task, result)
             if broken:
                 # Every future of a broken pool fails: record those still in flight and renew it.
@@ -641,7 +643,7 @@ def run_sweep(
     if not isinstance(threads, int) or isinstance(threads, bool) or threads < 1:
         raise SweepError(f"--threads: expected an integer >= 1, got {threads!r}")
     spec = make_spec(experiment, seeds, grid, overrides)
-    root = Path(out)
+    root = Path(out).absolute()  # workers (Ray's included) may run in another directory
     root.mkdir(parents=True, exist_ok=True)
     with _driver_lock(root):
         _check_or_write_spec(root, spec)

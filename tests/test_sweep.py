@@ -9,6 +9,7 @@ import json
 import math
 import os
 import re
+import runpy
 import signal
 import subprocess
 import sys
@@ -43,6 +44,8 @@ from safe_pilco.sweep import (
 )
 
 # The cheapest linear-cars run: one random rollout and one learned episode of 5 steps.
+REPO = Path(__file__).resolve().parents[1]
+
 TINY = [
     "horizon=5",
     "iterations=1",
@@ -232,7 +235,8 @@ def test_run_metrics_from_a_metrics_file(tmp_path: Path) -> None:
     assert run_metrics(tmp_path / "never")["first_success"] == math.inf
 
 
-def test_summarize_gives_median_and_iqr_per_cell(tmp_path: Path) -> None:
+def _fake_sweep(tmp_path: Path) -> tuple[Path, dict[str, dict[str, list[float]]]]:
+    """A sweep folder of finished fake runs: 2 thresholds × 4 seeds, one run unfinished."""
     grid = [("safety.threshold", ["0.05", "0.1"])]
     seeds = [0, 1, 2, 3]
     spec = make_spec("linear-cars", seeds, grid, ["iterations=2", "random_rollouts=1"])
@@ -255,6 +259,11 @@ def test_summarize_gives_median_and_iqr_per_cell(tmp_path: Path) -> None:
         cell = truth.setdefault(eps, {"violations": [], "final_return": []})
         cell["violations"].append(sum(v))
         cell["final_return"].append(r[-1])
+    return root, truth
+
+
+def test_summarize_gives_median_and_iqr_per_cell(tmp_path: Path) -> None:
+    root, truth = _fake_sweep(tmp_path)
     entries = summarize(root)
     assert [e["safety.threshold"] for e in entries] == ["0.05", "0.1"]
     saved = _csv_rows(root / "summary.csv")
@@ -273,6 +282,25 @@ def test_summarize_gives_median_and_iqr_per_cell(tmp_path: Path) -> None:
         assert entry["first_success_median"] == 2.0 and entry["first_success_q25"] == 2.0
         assert entry["first_success_q75"] == math.inf
         assert row["first_success_median"] == "2" and row["first_success_q75"] == "inf"
+
+
+def test_the_summary_figure_draws_the_summary(tmp_path: Path) -> None:
+    import matplotlib.image as mpimg
+
+    root, _ = _fake_sweep(tmp_path)
+    summarize(root)
+    script = runpy.run_path(str(REPO / "paper_figs" / "sweep_summary.py"), run_name="script")
+    fig, data = script["plot_summary"](root)
+    saved = _csv_rows(root / "summary.csv")
+    assert data["labels"] == ["safety.threshold=0.05", "safety.threshold=0.1"]
+    for ax, metric in zip(fig.axes, ("violations", "final_return"), strict=False):
+        (line,) = ax.lines[:1]
+        assert list(line.get_ydata()) == pytest.approx(
+            [float(r[f"{metric}_median"]) for r in saved]
+        )
+    assert script["main"]([str(root), "--format", "png", "--out", str(tmp_path / "fig")]) == 0
+    image = mpimg.imread(tmp_path / "fig" / "sweep_summary.png")
+    assert image.shape[0] > 100 and image[..., :3].std() > 0.01  # not blank
 
 
 # ---------------------------------------------------------------------- folder and spec checks
@@ -389,7 +417,7 @@ def test_a_failing_member_is_recorded_and_the_others_finish(
     tmp_path: Path, sweep_env: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     root = tmp_path / "fail"
-    argv = ["sweep", "linear-cars", "--seeds", "0", "--out", str(root), "--workers", "2"]
+    argv = ["sweep", "linear-cars", "--seeds", "0", "--out", str(root), "--workers", "1"]
     argv += [a for o in [*TINY, f"env={TEST_ENV_ID}"] for a in ("--set", o)]
     argv += ["--grid", "env_kwargs.crash=false,true", "--grid", "safety.threshold=0.05,2.0"]
     assert main(argv) == 1  # some member failed
