@@ -5,10 +5,11 @@
 
 Each case runs the same sweep (every member with one torch thread) into a fresh folder and
 times :func:`safe_pilco.sweep.run_sweep` end to end (pool or Ray start-up included). The table
-gives the speed-up over the first case and whether every member's final return equals the first
-case's (the members are deterministic, so they must). The 1-minute load average before and after
-each case is recorded: on a shared machine other people's processes take cores too, which lowers
-the measured speed-up. Results: ``benchmarks/results/sweep.json``.
+gives the speed-up over ``local:1`` (else the first case), the CPU time of the local pool's
+workers over the wall time (the cores they really got) and whether every member's final return
+equals the first case's (the members are deterministic, so they must). The 1-minute load
+average before and after each case is recorded: on a shared machine other people's processes
+take cores too, which lowers the measured speed-up. Results: ``benchmarks/results/sweep.json``.
 """
 
 from __future__ import annotations
@@ -93,14 +94,16 @@ def main(argv: list[str] | None = None) -> int:
             }
         )
         print(f"{case}: {seconds:.1f} s", file=sys.stderr, flush=True)
-    first = results[0]["seconds"]
+    # speed-up over one local worker when that case ran, else over the first case
+    base_case = next((r for r in results if r["case"] == "local:1"), results[0])
+    first = base_case["seconds"]
     print(
         f"{results[0]['members']} members ({args.experiment}, "
         f"{' '.join(SETTINGS)}), {cores()} cores"
     )
     print(
-        "| case | wall s | sum of member s | worker CPU s (cores busy) | speed-up vs first "
-        "| same returns | load 1-min |"
+        "| case | wall s | sum of member s | worker CPU s (cores busy) | "
+        f"speed-up vs {base_case['case']} | same returns | load 1-min |"
     )
     print("|---|---|---|---|---|---|---|")
     for r in results:

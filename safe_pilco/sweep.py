@@ -37,7 +37,6 @@ is locked (``flock``) while a process runs it, so two processes never write one 
 from __future__ import annotations
 
 import csv
-import fcntl
 import hashlib
 import io
 import itertools
@@ -181,10 +180,6 @@ class Member:
     id: str
     params: tuple[tuple[str, str], ...]
     seed: int
-
-    @property
-    def cell(self) -> tuple[tuple[str, str], ...]:
-        return self.params
 
     def overrides(self) -> list[str]:
         return [f"{k}={v}" for k, v in self.params] + [f"seed={self.seed}"]
@@ -366,6 +361,8 @@ def execute_member(run_dir: str, config: dict[str, Any], log_path: str) -> dict[
     the same member waits for the first). Returns ``{"status": "done" | "failed", "error": ...,
     "wall_seconds": ...}``.
     """
+    import fcntl  # POSIX only, like the rest of the run-directory code
+
     from .loop import read_run_config, run_experiment
 
     t0 = time.perf_counter()
@@ -526,7 +523,6 @@ def _ray_backend(
 
 
 # --------------------------------------------------------------------------------- driver
-INDEX_BASE = ["member", "seed"]
 INDEX_TAIL = ["status", "attempts", "error", *METRIC_COLUMNS]
 
 
@@ -551,6 +547,8 @@ def read_index(root: Path | str) -> list[dict[str, str]]:
 
 @contextmanager
 def _driver_lock(root: Path) -> Iterator[None]:
+    import fcntl
+
     with open(root / LOCK_FILE, "a+") as fh:
         try:
             fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -897,17 +895,21 @@ def add_sweep_commands(subparsers: Any) -> None:
 
 
 def _sweep_command(args: Any) -> int:
-    result = run_sweep(
-        args.experiment,
-        args.out,
-        seeds=parse_seeds(args.seeds),
-        grid=parse_grid(args.grid),
-        overrides=args.set,
-        workers=args.workers,
-        threads=args.threads,
-        backend=args.backend,
-        address=args.address,
-    )
+    try:
+        result = run_sweep(
+            args.experiment,
+            args.out,
+            seeds=parse_seeds(args.seeds),
+            grid=parse_grid(args.grid),
+            overrides=args.set,
+            workers=args.workers,
+            threads=args.threads,
+            backend=args.backend,
+            address=args.address,
+        )
+    except KeyboardInterrupt:
+        print(f"interrupted: run the same command again to resume the sweep in {args.out}")
+        return 130
     for row in result.rows:
         if row["status"] == "failed":
             print(f"failed: {row['member']}: {row['error'].splitlines()[-1]}")

@@ -30,6 +30,7 @@ from safe_pilco.sweep import (
     SweepError,
     cores,
     episodes_done,
+    execute_member,
     expand,
     make_spec,
     member_dir,
@@ -467,6 +468,8 @@ def test_a_killed_sweep_resumes_without_rerunning_finished_members(
             pass
     interrupted_at = episodes_done(second)
     assert 1 <= interrupted_at < 3
+    # the index written by the killed driver: seed0 finished, seed1 was running
+    assert [r["status"] for r in read_index(root)] == ["done", "running"]
     stamps = {p: p.stat().st_mtime_ns for p in first.rglob("*") if p.is_file()}
     result = run_sweep(
         "linear-cars", root, seeds=[0, 1], overrides=overrides, workers=1, say=_quiet
@@ -484,6 +487,16 @@ def test_a_killed_sweep_resumes_without_rerunning_finished_members(
         ("seed0", "done", "1"),
         ("seed1", "done", "2"),
     ]
+
+
+def test_a_member_directory_of_another_configuration_is_not_overwritten(tmp_path: Path) -> None:
+    other = load_experiment("linear-cars", [*TINY, "seed=5"])
+    _fake_run(tmp_path / "m", other, [])  # a started run (random episode only) of seed 5
+    before = (tmp_path / "m" / "metrics.csv").read_text()
+    config = load_experiment("linear-cars", [*TINY, "seed=0"])
+    result = execute_member(str(tmp_path / "m"), config, str(tmp_path / "m.log"))
+    assert result["status"] == "failed" and "differs" in result["error"]
+    assert (tmp_path / "m" / "metrics.csv").read_text() == before
 
 
 # --------------------------------------------------------------------------------- Ray backend
