@@ -77,6 +77,9 @@ def plot_summary(path: Path | str) -> tuple[Figure, dict[str, Any]]:
         for xi, m in zip(x, med, strict=True):
             if math.isinf(m):
                 ax.annotate("never", (xi, top), ha="center", va="bottom", fontsize=8)
+        if metric != "final_return":  # counts: from 0, with room for "never" at the top
+            ax.set_ylim(-0.04 * top, top * 1.1)
+        ax.set_xmargin(0.15)
         ax.set_xticks(x, labels, rotation=30, ha="right", fontsize=8)
         ax.set_title(title, fontsize=10)
         ax.grid(True, alpha=0.3)

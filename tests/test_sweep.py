@@ -527,6 +527,6 @@ def test_ray_backend_runs_the_same_grid(tmp_path: Path, sweep_env: Path) -> None
     )
     direct = run_experiment(config, tmp_path / "direct", progress=_quiet)
     assert float(row["final_return"]) == pytest.approx(direct[-1]["realised_return"], abs=1e-9)
-    assert read_metrics(root / row["member"])[-1]["realised_cost"] == str(
-        direct[-1]["realised_cost"]
-    )
+    # to rounding: this process may use the fused kernel, the workers the pure-torch path
+    realised = float(read_metrics(root / row["member"])[-1]["realised_cost"])
+    assert realised == pytest.approx(direct[-1]["realised_cost"], rel=1e-12)
