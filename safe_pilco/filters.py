@@ -1,0 +1,707 @@
+r"""A run-time safety filter: the smallest change of a proposed action that keeps the GP's
+one-step prediction inside the constraints with confidence ``1 - δ``.
+
+At a real state ``x`` and a proposed action ``u_p`` (both in raw units) the filter solves the QP
+
+.. math::
+
+    \min_u \; (u - u_p)^\top W (u - u_p) \quad \text{s.t.} \quad
+    u_{lo} \le u \le u_{hi}, \qquad
+    a_j^\top \big(\mu_0 + J (u - u_p)\big) + z_{1-δ}\, σ_j \le b_j \quad (j = 1..m),
+
+where ``μ_0 = μ(x, u_p)`` is the GP's predicted mean of the next state (at the next decision
+time, i.e. after the ``subs`` environment steps the action is held for), ``J = ∂μ/∂u`` its
+Jacobian at the proposal (torch autograd), ``σ_j = sqrt(a_jᵀ Σ_0 a_j)`` the predictive standard
+deviation along ``a_j`` and ``z_{1-δ} = Φ⁻¹(1 - δ)``. **The predictive covariance ``Σ_0`` is
+held fixed at the proposal** (only the mean is linearised in ``u``), which keeps every chance
+constraint linear in ``u``. For a Gaussian next state with that mean and covariance, each
+constraint then holds with probability at least ``1 - δ`` (per constraint, not jointly).
+
+Each constraint of :mod:`safe_pilco.constraints` becomes a fixed number of half-spaces
+``a^T x <= b`` in raw state units (:func:`linearize_constraint`): a
+:class:`~safe_pilco.constraints.HalfspaceConstraint` is itself; a safe-inside
+:class:`~safe_pilco.constraints.BoxConstraint` is its ``2K`` faces; a keep-out box is the face
+through which the predicted point is closest to leaving (or furthest outside); an
+:class:`~safe_pilco.constraints.EllipsoidObstacle` (circles included) is its supporting
+half-space at the boundary point ``c + (μ_d - c)/sqrt(q(μ))`` on the ray from the centre through
+the predicted point (for a circle: the tangent at the nearest boundary point). The supporting
+half-space excludes the whole (convex) obstacle, so it is conservative.
+
+Fallbacks (never an exception inside :meth:`SafetyFilter.filter`):
+
+1. the proposal already satisfies the action bounds and every linearised chance constraint:
+   it is returned unchanged (``status="unchanged"``, ``intervened=False``, no QP is solved);
+2. otherwise the hard QP is solved with OSQP (``status="solved"``);
+3. if it is infeasible (or OSQP fails), a soft QP with slacks ``s >= 0`` on every chance
+   constraint and the penalty ``ρ Σ_j s_j + ε‖s‖²`` (``ρ = slack_penalty``, large) is solved; it
+   is always feasible (``status="soft"``, ``slack = max_j s_j``);
+4. if that also fails (or the model evaluation raises), the user's ``backup`` action (a fixed
+   action or a function of the state), else the proposal projected onto the action bounds, is
+   returned (``status="backup"``; ``message`` says why).
+
+Both QPs are OSQP problems set up once, with a fixed sparsity pattern, and updated in place
+(``q``, ``A``'s values, ``l``, ``u``) at every step; OSQP warm-starts from the previous solution.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from statistics import NormalDist
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+import torch
+from torch import Tensor
+
+from .constraints import BoxConstraint, Constraint, EllipsoidObstacle, HalfspaceConstraint
+from .features import StateFeatures
+from .models import MGPR
+from .transforms import StateNormalizer
+
+__all__ = [
+    "STATUSES",
+    "FilterResult",
+    "FilteredPolicy",
+    "GPStepModel",
+    "SafetyFilter",
+    "linearize_constraint",
+    "num_halfspaces",
+]
+
+#: Possible values of :attr:`FilterResult.status`, in the order of the fallbacks.
+STATUSES = ("unchanged", "solved", "soft", "backup")
+
+_SOLVED = (osqp.SolverStatus.OSQP_SOLVED,)
+
+
+# ------------------------------------------------------------------------------ the GP model
+class GPStepModel:
+    """The GP's one-step prediction in raw units, with Jacobians by autograd.
+
+    The loop's GP works on normalised states ``z = (x - offset)/scale`` and reads the input
+    ``[φ(z)[model_dims], u]`` (raw actions); it predicts ``Δz = z' - z`` where ``z'`` is the state
+    at the next decision time. In raw units the prediction is
+
+    ``mean = x + scale ∘ E[Δz]``, ``var = scale² ∘ (Var[Δz] + σ²_n)`` (diagonal: the outputs are
+    independent GPs; ``σ²_n`` only with ``include_noise``).
+
+    Args:
+        model: the :class:`~safe_pilco.models.MGPR` (``E = len(model_dims) + F`` inputs, ``D``
+            outputs).
+        normalizer: the state normalisation (default: identity).
+        features: the GP's input features (default: the identity on the state).
+        include_noise: add the GP's observation-noise variance to the predictive variance.
+    """
+
+    def __init__(
+        self,
+        model: MGPR,
+        normalizer: StateNormalizer | None = None,
+        features: StateFeatures | None = None,
+        *,
+        include_noise: bool = True,
+    ) -> None:
+        D = model.output_dim
+        self.model = model
+        self.normalizer = normalizer or StateNormalizer.identity(D)
+        self.features = features or StateFeatures.identity(D)
+        if self.normalizer.state_dim != D or self.features.state_dim != D:
+            raise ValueError(
+                f"normalizer, features: expected state dimension {D} (the model's outputs), got "
+                f"{self.normalizer.state_dim} and {self.features.state_dim}"
+            )
+        n_state_inputs = len(self.features.model_dims)  # type: ignore[arg-type]
+        self.action_dim = model.input_dim - n_state_inputs
+        if self.action_dim < 1:
+            raise ValueError(
+                f"model: expected {n_state_inputs} state inputs plus at least one action input, "
+                f"got input dimension {model.input_dim}"
+            )
+        self.state_dim = D
+        self.include_noise = bool(include_noise)
+
+    def _forward(self, x: Tensor, u: Tensor, with_var: bool = True) -> tuple[Tensor, Tensor | None]:
+        """Raw next-state mean and variance for ``x: (B, D)``, ``u: (B, F)`` (differentiable).
+
+        The mean is evaluated from the model's cached posterior terms, ``E[Δz_a] = k_a(x̃)ᵀ β_a``
+        (differentiable in ``x`` and ``u``); the variance is :meth:`MGPR.predict`'s (no gradient).
+        """
+        terms = self.model.posterior_terms()
+        z = self.normalizer.normalize(x)
+        inp = self.features.model_input(z, u)  # (B, E)
+        diff = (inp[None, :, None, :] - terms.inputs[None, None, :, :]) * (
+            terms.inv_lengthscales[:, None, None, :]
+        )  # (D, B, n, E)
+        k = torch.exp(terms.log_signal_variance[:, None, None] - 0.5 * diff.square().sum(-1))
+        mean_dz = (k * terms.beta[:, None, :]).sum(-1).T  # (B, D)
+        scale = self.normalizer.scale.to(x)
+        mean = x + scale * mean_dz
+        if not with_var:
+            return mean, None
+        with torch.no_grad():
+            # the latent variance by MGPR.predict (triangular solves: no cancellation error)
+            var_dz = self.model.predict(inp.detach())[1]
+            if self.include_noise:
+                var_dz = var_dz + self.model.noise_variance.detach().to(x)
+        return mean, scale.square() * var_dz
+
+    def predict(self, state: Tensor, action: Tensor) -> tuple[Tensor, Tensor]:
+        """``mean: (..., D)`` and ``var: (..., D)`` of the next raw state.
+
+        Args:
+            state: ``(..., D)`` raw states; action: ``(..., F)`` raw actions.
+        """
+        x, u = self._inputs(state, action)
+        batch = torch.broadcast_shapes(x.shape[:-1], u.shape[:-1])
+        x = x.expand(*batch, self.state_dim).reshape(-1, self.state_dim)
+        u = u.expand(*batch, self.action_dim).reshape(-1, self.action_dim)
+        with torch.no_grad():
+            mean, var = self._forward(x, u)
+        assert var is not None
+        return mean.reshape(*batch, -1), var.reshape(*batch, -1)
+
+    def linearize(self, state: Tensor, action: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Prediction and Jacobians of the mean at ``state: (B, D)``, ``action: (B, F)``.
+
+        Returns:
+            mean ``(B, D)``, var ``(B, D)``, ``∂mean/∂x: (B, D, D)``, ``∂mean/∂u: (B, D, F)``
+            (rows: outputs), by torch autograd. The batch rows are independent, so the
+            vector-Jacobian products with the ``D`` unit vectors (one batched backward pass)
+            give the Jacobians of all rows.
+        """
+        x, u = self._inputs(state, action)
+        if x.dim() != 2 or u.shape != (x.shape[0], self.action_dim):
+            raise ValueError(
+                f"state, action: expected shapes (B, {self.state_dim}) and (B, "
+                f"{self.action_dim}), got {tuple(x.shape)} and {tuple(u.shape)}"
+            )
+        x = x.detach().requires_grad_(True)
+        u = u.detach().requires_grad_(True)
+        D = self.state_dim
+        with torch.enable_grad():
+            mean, var = self._forward(x, u)
+            basis = torch.eye(D, dtype=mean.dtype)[:, None, :].expand(D, *mean.shape)
+            jx, ju = torch.autograd.grad(mean, (x, u), basis, is_grads_batched=True)
+        assert var is not None
+        return mean.detach(), var, jx.transpose(0, 1), ju.transpose(0, 1)
+
+    def _inputs(self, state: Tensor, action: Tensor) -> tuple[Tensor, Tensor]:
+        dtype = self.model.X.dtype
+        x = torch.as_tensor(state, dtype=dtype)
+        u = torch.as_tensor(action, dtype=dtype)
+        if x.shape[-1:] != (self.state_dim,):
+            raise ValueError(f"state: expected shape (..., {self.state_dim}), got {tuple(x.shape)}")
+        if u.shape[-1:] != (self.action_dim,):
+            raise ValueError(
+                f"action: expected shape (..., {self.action_dim}), got {tuple(u.shape)}"
+            )
+        return x, u
+
+
+# ----------------------------------------------------------------------- linearisation
+def num_halfspaces(constraint: Constraint) -> int:
+    """How many half-spaces :func:`linearize_constraint` returns for ``constraint``."""
+    if isinstance(constraint, BoxConstraint) and constraint.safe_inside:
+        return 2 * len(constraint.dims)
+    if isinstance(constraint, HalfspaceConstraint | BoxConstraint | EllipsoidObstacle):
+        return 1
+    raise TypeError(
+        f"constraint: expected a HalfspaceConstraint, BoxConstraint or EllipsoidObstacle, got "
+        f"{type(constraint).__name__}"
+    )
+
+
+def linearize_constraint(
+    constraint: Constraint, point: np.ndarray, fallback: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Half-spaces ``A x <= b`` (raw state units) approximating ``constraint`` near ``point``.
+
+    Args:
+        constraint: a half-space, box or ellipsoid constraint.
+        point: ``(D,)`` the predicted state at which non-convex constraints are linearised.
+        fallback: ``(D,)`` a second point (e.g. the current state) whose direction from an
+            ellipsoid's centre is used when ``point`` is exactly at the centre.
+
+    Returns:
+        ``A: (k, D)``, ``b: (k,)`` with ``k = num_halfspaces(constraint)``; infinite box bounds
+        give rows ``0ᵀ x <= +inf``. The safe side is ``A x <= b`` (the project's ``g <= 0``).
+    """
+    point = np.asarray(point, dtype=np.float64)
+    D = point.shape[0]
+    if isinstance(constraint, HalfspaceConstraint):
+        return constraint.a.numpy()[None, :].copy(), np.array([constraint.b])
+    if isinstance(constraint, BoxConstraint):
+        dims = list(constraint.dims)
+        low, high = constraint.low.numpy(), constraint.high.numpy()
+        if constraint.safe_inside:
+            A = np.zeros((2 * len(dims), D))
+            b = np.empty(2 * len(dims))
+            for k, d in enumerate(dims):
+                finite_hi, finite_lo = math.isfinite(high[k]), math.isfinite(low[k])
+                A[2 * k, d] = 1.0 if finite_hi else 0.0
+                b[2 * k] = high[k] if finite_hi else math.inf
+                A[2 * k + 1, d] = -1.0 if finite_lo else 0.0
+                b[2 * k + 1] = -low[k] if finite_lo else math.inf
+            return A, b
+        # keep-out box: unsafe where x_k - l_k > 0 and h_k - x_k > 0 for all k; keep the face
+        # with the smallest depth, i.e. the side the point is closest to leaving through.
+        xd = point[dims]
+        depths = np.concatenate([xd - low, high - xd])  # (2K,): x_k - l_k, then h_k - x_k
+        depths = np.where(np.isfinite(depths), depths, np.inf)
+        j = int(np.argmin(depths))
+        A = np.zeros((1, D))
+        K = len(dims)
+        if j < K:  # stay below the low face: x_d <= l
+            A[0, dims[j]] = 1.0
+            return A, np.array([low[j]])
+        A[0, dims[j - K]] = -1.0  # stay above the high face: -x_d <= -h
+        return A, np.array([-high[j - K]])
+    if isinstance(constraint, EllipsoidObstacle):
+        dims = list(constraint.dims)
+        c = constraint.center.numpy()
+        S = constraint.shape.numpy()
+        delta = point[dims] - c
+        q = float(delta @ S @ delta)
+        if not q > 1e-24 and fallback is not None:
+            delta = np.asarray(fallback, dtype=np.float64)[dims] - c
+            q = float(delta @ S @ delta)
+        if not q > 1e-24:
+            delta = np.zeros(len(dims))
+            delta[0] = 1.0
+            q = float(delta @ S @ delta)
+        boundary = c + delta / math.sqrt(q)
+        normal = S @ (boundary - c)  # outward normal at the boundary point
+        A = np.zeros((1, D))
+        A[0, dims] = -normal  # safe side: normalᵀ (x_d - boundary) >= 0
+        return A, np.array([-float(normal @ boundary)])
+    raise TypeError(
+        f"constraint: expected a HalfspaceConstraint, BoxConstraint or EllipsoidObstacle, got "
+        f"{type(constraint).__name__}"
+    )
+
+
+# ----------------------------------------------------------------------------- OSQP helpers
+class _InPlaceQP:
+    """``min ½ vᵀ P v + qᵀ v  s.t.  l <= A v <= u`` with a fixed dense pattern for ``A``.
+
+    ``A``'s structure is given by a boolean mask; :meth:`solve` takes the dense matrix, copies
+    the masked entries into OSQP's CSC values (``Ax``) and updates ``q``, ``l``, ``u`` in place.
+    """
+
+    def __init__(self, P: np.ndarray, mask: np.ndarray, **settings: object) -> None:
+        P_csc = sp.csc_matrix(np.triu(P))
+        rows, cols = np.nonzero(mask)
+        order = np.lexsort((rows, cols))  # CSC order: by column, then by row
+        self._rows, self._cols = rows[order], cols[order]
+        A = sp.csc_matrix(
+            (np.ones(len(rows)), (self._rows, self._cols)), shape=mask.shape, dtype=np.float64
+        )
+        A.sort_indices()
+        if not (np.array_equal(A.indices, self._rows) and A.nnz == len(rows)):
+            raise AssertionError("unexpected CSC layout")
+        self._solver = osqp.OSQP()
+        m, n = mask.shape
+        self._solver.setup(
+            P_csc, np.zeros(n), A, -np.full(m, np.inf), np.full(m, np.inf), **settings
+        )
+        self.n, self.m = n, m
+
+    def solve(
+        self, q: np.ndarray, A: np.ndarray, lo: np.ndarray, hi: np.ndarray
+    ) -> tuple[np.ndarray | None, str]:
+        self._solver.update(q=q, Ax=A[self._rows, self._cols], l=lo, u=hi)
+        res = self._solver.solve(raise_error=False)
+        if res.info.status_val in _SOLVED and res.x is not None and np.isfinite(res.x).all():
+            self.last_dual = np.asarray(res.y, dtype=np.float64)
+            return np.asarray(res.x, dtype=np.float64), res.info.status
+        return None, res.info.status
+
+
+_OSQP_SETTINGS = {
+    "verbose": False,
+    "eps_abs": 1e-8,
+    "eps_rel": 1e-8,
+    "eps_prim_inf": 1e-7,
+    "eps_dual_inf": 1e-7,
+    "max_iter": 20000,
+    "polishing": False,
+    "warm_starting": True,
+    "adaptive_rho": True,
+}
+
+
+# ------------------------------------------------------------------------------ the filter
+@dataclass
+class FilterResult:
+    """Outcome of one :meth:`SafetyFilter.filter` call.
+
+    Attributes:
+        action: ``(F,)`` the action to apply (always within the action bounds).
+        intervened: the filter changed the proposal (``status != "unchanged"``).
+        slack: largest slack of the soft QP (0 unless ``status == "soft"``; ``nan`` for
+            ``"backup"``), in the units of the constraints' ``b``.
+        status: one of :data:`STATUSES`.
+        proposed: ``(F,)`` the proposal as given.
+        margin: ``max_j`` of the linearised chance constraint ``aᵀμ + zσ - b`` at ``action``
+            (``<= 0``: predicted safe with confidence ``1 - δ``; ``nan`` when unknown).
+        seconds: wall time of the call.
+        message: why a fallback was taken (empty otherwise).
+    """
+
+    action: np.ndarray
+    intervened: bool
+    slack: float
+    status: str
+    proposed: np.ndarray
+    margin: float = math.nan
+    seconds: float = 0.0
+    message: str = ""
+
+
+class SafetyFilter:
+    """Minimal-change safety filter on the GP's one-step chance constraints (module docstring).
+
+    Args:
+        model: the GP dynamics model (:class:`~safe_pilco.models.MGPR`) or a
+            :class:`GPStepModel` wrapping it with the loop's normaliser and features.
+        constraints: state constraints in raw units (``g(x) <= 0`` safe).
+        confidence: ``1 - δ`` in ``(0, 1)``, per constraint and step.
+        action_bounds: ``(low, high)``, each ``(F,)`` (finite).
+        normalizer, features: passed to :class:`GPStepModel` when ``model`` is an ``MGPR``.
+        weights: ``W``, ``(F,)`` (diagonal) or ``(F, F)`` symmetric positive definite
+            (default identity).
+        slack_penalty: ``ρ`` of the soft QP (per unit of slack).
+        backup: the last-resort action ``(F,)`` or a function ``state -> action`` (default: the
+            proposal projected onto the action bounds).
+        include_noise: see :class:`GPStepModel`.
+        tolerance: a proposal whose linearised constraints are all ``<= tolerance`` counts as
+            safe and is returned unchanged.
+        horizon: ``H``, decisions looked ahead with the action held (default 1: the one-step
+            filter). ``H > 1`` also constrains the states ``2..H`` decisions ahead under the held
+            action (see :meth:`chance_constraints`), so that a fast robot starts braking in time;
+            only the first action is applied, and the filter runs again at the next step.
+    """
+
+    def __init__(
+        self,
+        model: MGPR | GPStepModel,
+        constraints: Sequence[Constraint],
+        confidence: float = 0.95,
+        action_bounds: tuple[Sequence[float], Sequence[float]] | None = None,
+        *,
+        normalizer: StateNormalizer | None = None,
+        features: StateFeatures | None = None,
+        weights: Sequence[float] | np.ndarray | None = None,
+        slack_penalty: float = 1e4,
+        backup: np.ndarray | Sequence[float] | Callable[[np.ndarray], np.ndarray] | None = None,
+        include_noise: bool = True,
+        tolerance: float = 0.0,
+        horizon: int = 1,
+    ) -> None:
+        if isinstance(model, GPStepModel):
+            self.step_model = model
+        elif isinstance(model, MGPR):
+            self.step_model = GPStepModel(model, normalizer, features, include_noise=include_noise)
+        else:
+            raise TypeError(f"model: expected an MGPR or a GPStepModel, got {type(model).__name__}")
+        D, F = self.step_model.state_dim, self.step_model.action_dim
+        self.state_dim, self.action_dim = D, F
+        if not (isinstance(confidence, int | float) and 0.0 < confidence < 1.0):
+            raise ValueError(f"confidence: expected 1 - δ in (0, 1), got {confidence!r}")
+        self.confidence = float(confidence)
+        self.z = NormalDist().inv_cdf(self.confidence)
+        if action_bounds is None:
+            raise ValueError("action_bounds: expected (low, high) with shapes (F,), got None")
+        low = np.asarray(action_bounds[0], dtype=np.float64).reshape(-1)
+        high = np.asarray(action_bounds[1], dtype=np.float64).reshape(-1)
+        if low.shape != (F,) or high.shape != (F,):
+            raise ValueError(
+                f"action_bounds: expected low and high of shape ({F},), got {low.shape} and "
+                f"{high.shape}"
+            )
+        if not (np.isfinite(low).all() and np.isfinite(high).all() and (low <= high).all()):
+            raise ValueError(
+                f"action_bounds: expected finite low <= high, got low {low.tolist()}, high "
+                f"{high.tolist()}"
+            )
+        self.low, self.high = low, high
+        self.constraints = list(constraints)
+        for i, c in enumerate(self.constraints):
+            try:
+                num_halfspaces(c)
+            except TypeError as exc:
+                raise TypeError(f"constraints[{i}]: {exc}") from exc
+            dims = getattr(c, "dims", range(getattr(c, "state_dim", D)))
+            if getattr(c, "state_dim", D) != D or any(not 0 <= d < D for d in dims):
+                raise ValueError(
+                    f"constraints[{i}]: expected a constraint on a {D}-dimensional state, got {c!r}"
+                )
+        if not (isinstance(horizon, int) and horizon >= 1):
+            raise ValueError(f"horizon: expected an integer >= 1, got {horizon!r}")
+        self.horizon = horizon
+        self.num_rows = horizon * sum(num_halfspaces(c) for c in self.constraints)
+        W = np.eye(F) if weights is None else np.asarray(weights, dtype=np.float64)
+        if W.shape == (F,):
+            W = np.diag(W)
+        if W.shape != (F, F) or not np.isfinite(W).all():
+            raise ValueError(f"weights: expected shape ({F},) or ({F}, {F}), got {W.shape}")
+        W = 0.5 * (W + W.T)
+        if np.linalg.eigvalsh(W).min() <= 0:
+            raise ValueError("weights: expected a symmetric positive definite W")
+        self.weights = W
+        if not (slack_penalty > 0 and math.isfinite(slack_penalty)):
+            raise ValueError(f"slack_penalty: expected a finite value > 0, got {slack_penalty!r}")
+        self.slack_penalty = float(slack_penalty)
+        if backup is not None and not callable(backup):
+            backup = np.asarray(backup, dtype=np.float64).reshape(-1)
+            if backup.shape != (F,):
+                raise ValueError(f"backup: expected shape ({F},), got {backup.shape}")
+        self.backup = backup
+        if not tolerance >= 0:
+            raise ValueError(f"tolerance: expected >= 0, got {tolerance!r}")
+        self.tolerance = float(tolerance)
+        m = self.num_rows
+        # hard QP in u: rows [I; G]
+        mask = np.vstack([np.eye(F, dtype=bool), np.ones((m, F), dtype=bool)])
+        self._hard = _InPlaceQP(2.0 * W, mask, **_OSQP_SETTINGS)
+        # soft QP in (u, s): rows [I 0; G -I; 0 I]
+        eps = 1e-6 * float(np.abs(W).max())
+        P_soft = np.zeros((F + m, F + m))
+        P_soft[:F, :F] = 2.0 * W
+        P_soft[F:, F:] = 2.0 * eps * np.eye(m)
+        mask_soft = np.zeros((F + 2 * m, F + m), dtype=bool)
+        mask_soft[:F, :F] = np.eye(F, dtype=bool)
+        mask_soft[F : F + m, :F] = True
+        mask_soft[F : F + m, F:] = np.eye(m, dtype=bool)
+        mask_soft[F + m :, F:] = np.eye(m, dtype=bool)
+        self._soft = _InPlaceQP(P_soft, mask_soft, **_OSQP_SETTINGS)
+
+    # --------------------------------------------------------------------------- pieces
+    def chance_constraints(
+        self, state: np.ndarray, proposed: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The linearised chance constraints ``G u <= h`` at ``(state, proposed)``.
+
+        The nominal states ``x̄_k`` (``k = 1..H``, ``H = horizon``) follow the GP mean with the
+        proposal held, ``x̄_{k+1} = μ(x̄_k, u_p)``; their sensitivities ``J_k = ∂x̄_k/∂u`` and
+        covariances ``Σ_k`` are propagated by linearisation (``A_k = ∂μ/∂x``, ``B_k = ∂μ/∂u`` at
+        ``(x̄_k, u_p)``; ``J_1 = B_0``, ``J_{k+1} = A_k J_k + B_k``; ``Σ_1 = diag(var_0)``,
+        ``Σ_{k+1} = A_k Σ_k A_kᵀ + diag(var_k)``, all held fixed at the proposal). For
+        ``H = 1`` this is the one-step prediction ``μ_0 = μ(x, u_p)``, ``J = ∂μ/∂u`` and
+        ``Σ_0 = diag(var(x, u_p))`` of the module docstring. Each constraint is linearised at
+        each ``x̄_k`` (``A x <= b``) and gives the rows ``G = A J_k``,
+        ``h = b - A x̄_k + A J_k u_p - z σ`` with ``σ_j = sqrt(A_j Σ_k A_jᵀ)``.
+
+        Returns ``G: (m, F)``, ``h: (m,)`` with ``m = horizon · Σ num_halfspaces``.
+        """
+        H, D, F = self.horizon, self.state_dim, self.action_dim
+        u = torch.as_tensor(proposed, dtype=torch.float64)
+        xs = [torch.as_tensor(state, dtype=torch.float64)]
+        for _ in range(H - 1):
+            xs.append(self.step_model.predict(xs[-1], u)[0])
+        X = torch.stack(xs)  # (H, D): the points x̄_0..x̄_{H-1} at which the GP is linearised
+        mean, var, jx, ju = self.step_model.linearize(X, u.expand(H, F))
+        mean, var, jx, ju = mean.numpy(), var.numpy(), jx.numpy(), ju.numpy()
+        rows_G, rows_h = [], []
+        J = np.zeros((D, F))
+        S = np.zeros((D, D))
+        for k in range(H):
+            J = jx[k] @ J + ju[k]
+            S = jx[k] @ S @ jx[k].T + np.diag(var[k])
+            mu = mean[k]
+            for c in self.constraints:
+                A, b = linearize_constraint(c, mu, fallback=state)
+                G = A @ J
+                sigma = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", A, S, A), 0.0))
+                with np.errstate(invalid="ignore"):
+                    h = b - A @ mu + G @ proposed - self.z * sigma
+                rows_G.append(G)
+                rows_h.append(np.where(np.isfinite(b), h, np.inf))
+        if not rows_G:
+            return np.zeros((0, F)), np.zeros(0)
+        return np.vstack(rows_G), np.concatenate(rows_h)
+
+    def solve_qp(
+        self, proposed: np.ndarray, G: np.ndarray, h: np.ndarray
+    ) -> tuple[np.ndarray | None, np.ndarray | None, str]:
+        """Solve the hard QP, else the soft QP, for ``G u <= h`` (without the fast path).
+
+        Returns ``(action or None, slack or None, "solved" | "soft" | OSQP's status)``.
+        """
+        F, m = self.action_dim, self.num_rows
+        # rows scaled to unit norm: OSQP's tolerances then hold in units of u
+        norms = np.linalg.norm(G, axis=1)
+        scale = np.where(norms > 1e-12, 1.0 / np.where(norms > 1e-12, norms, 1.0), 1.0)
+        G, h = G * scale[:, None], h * scale
+        Wup = self.weights @ proposed
+        A_hard = np.vstack([np.eye(F), G])
+        lo = np.concatenate([self.low, np.full(m, -np.inf)])
+        hi = np.concatenate([self.high, h])
+        u, status = self._hard.solve(-2.0 * Wup, A_hard, lo, hi)
+        if u is not None:
+            u = _refine(u, self._hard.last_dual, self.weights, proposed, A_hard, lo, hi)
+        if u is not None and bool(np.all(G @ u <= h + 1e-6 * (1 + np.abs(h)))):
+            return np.clip(u, self.low, self.high), np.zeros(m), "solved"
+        q = np.concatenate([-2.0 * Wup, np.full(m, self.slack_penalty)])
+        A_soft = np.zeros((F + 2 * m, F + m))
+        A_soft[:F, :F] = np.eye(F)
+        A_soft[F : F + m, :F] = G
+        A_soft[F : F + m, F:] = -np.eye(m)
+        A_soft[F + m :, F:] = np.eye(m)
+        lo = np.concatenate([self.low, np.full(m, -np.inf), np.zeros(m)])
+        hi = np.concatenate([self.high, h, np.full(m, np.inf)])
+        v, soft_status = self._soft.solve(q, A_soft, lo, hi)
+        if v is not None:
+            slack = np.maximum(v[F:], 0.0) / scale  # in the units of the unscaled rows
+            return np.clip(v[:F], self.low, self.high), slack, "soft"
+        return None, None, f"hard QP: {status}; soft QP: {soft_status}"
+
+    def _backup(self, state: np.ndarray, proposed: np.ndarray) -> np.ndarray:
+        if self.backup is None:
+            action = proposed
+        elif callable(self.backup):
+            action = np.asarray(self.backup(state), dtype=np.float64).reshape(-1)
+        else:
+            action = self.backup
+        if action.shape != (self.action_dim,) or not np.isfinite(action).all():
+            action = np.zeros(self.action_dim)
+        return np.clip(action, self.low, self.high)
+
+    # --------------------------------------------------------------------------- the call
+    def filter(self, state: np.ndarray, proposed_action: np.ndarray) -> FilterResult:
+        """The safe action closest to ``proposed_action`` at ``state`` (both raw, ``(D,)``, ``(F,)``).
+
+        Raises :class:`ValueError` only for wrongly shaped arguments; every numerical or solver
+        failure is handled by the documented fallbacks and reported in the result.
+        """
+        t0 = time.perf_counter()
+        x = np.asarray(state, dtype=np.float64).reshape(-1)
+        p = np.asarray(proposed_action, dtype=np.float64).reshape(-1)
+        if x.shape != (self.state_dim,):
+            raise ValueError(f"state: expected shape ({self.state_dim},), got {x.shape}")
+        if p.shape != (self.action_dim,):
+            raise ValueError(f"proposed_action: expected shape ({self.action_dim},), got {p.shape}")
+
+        def done(action: np.ndarray, status: str, slack: float, margin: float, msg: str = ""):
+            return FilterResult(
+                action=action,
+                intervened=status != "unchanged",
+                slack=slack,
+                status=status,
+                proposed=p.copy(),
+                margin=margin,
+                seconds=time.perf_counter() - t0,
+                message=msg,
+            )
+
+        try:
+            if not (np.isfinite(x).all() and np.isfinite(p).all()):
+                raise ValueError("non-finite state or proposed action")
+            p_in = np.clip(p, self.low, self.high)
+            G, h = self.chance_constraints(x, p_in)
+            if not (np.isfinite(G).all() and not np.isnan(h).any()):
+                raise ValueError("non-finite linearised constraints")
+            margin_p = float((G @ p_in - h).max()) if len(h) else -math.inf
+            if bool(np.array_equal(p_in, p)) and margin_p <= self.tolerance:
+                return done(p.copy(), "unchanged", 0.0, margin_p)
+            u, slack, status = self.solve_qp(p, G, h)
+            if u is None or slack is None:
+                action = self._backup(x, p)
+                return done(action, "backup", math.nan, _margin(G, h, action), status)
+            return done(u, status, float(slack.max(initial=0.0)), _margin(G, h, u))
+        except Exception as exc:  # never raise in the control loop
+            try:
+                action = self._backup(x, p if np.isfinite(p).all() else np.zeros_like(p))
+            except Exception:
+                action = np.clip(np.zeros(self.action_dim), self.low, self.high)
+            return done(action, "backup", math.nan, math.nan, f"{type(exc).__name__}: {exc}")
+
+    __call__ = filter
+
+
+def _refine(
+    u: np.ndarray,
+    y: np.ndarray,
+    W: np.ndarray,
+    target: np.ndarray,
+    A: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+) -> np.ndarray:
+    """Exact solution on OSQP's active set (an active-set "polish"), when it checks out.
+
+    Rows with a non-zero dual ``y`` (OSQP: ``y > 0`` upper bound, ``y < 0`` lower bound active)
+    are made equalities and the KKT system ``[2W  A_actᵀ; A_act  0] [u; λ] = [2W u_p; bound]``
+    is solved. The refined point is returned only if it is feasible (to 1e-9) and its multipliers
+    have the signs of a KKT point; otherwise OSQP's own solution is kept.
+    """
+    scale = 1e-7 * max(1.0, float(np.abs(y).max(initial=0.0)))
+    upper, lower = y > scale, y < -scale
+    active = upper | lower
+    F = len(u)
+    k = int(active.sum())
+    if k > F:
+        return u
+    A_act = A[active]
+    rhs_b = np.where(upper, hi, lo)[active]
+    kkt = np.block([[2.0 * W, A_act.T], [A_act, np.zeros((k, k))]])
+    try:
+        sol = np.linalg.solve(kkt, np.concatenate([2.0 * W @ target, rhs_b]))
+    except np.linalg.LinAlgError:
+        return u
+    v, lam = sol[:F], sol[F:]
+    Av = A @ v
+    sign = np.where(upper, 1.0, -1.0)[active]
+    tol = 1e-9 * (1.0 + np.abs(np.concatenate([lo[np.isfinite(lo)], hi[np.isfinite(hi)]])).max())
+    if np.all(Av <= hi + tol) and np.all(Av >= lo - tol) and np.all(sign * lam >= -1e-9):
+        return v
+    return u
+
+
+def _margin(G: np.ndarray, h: np.ndarray, u: np.ndarray) -> float:
+    return float((G @ u - h).max()) if len(h) else -math.inf
+
+
+# ------------------------------------------------------------------------ policy wrapper
+@dataclass
+class FilteredPolicy:
+    """``state -> action`` of ``policy`` passed through ``safety_filter``, with a log.
+
+    Works around any policy: a learned controller (:func:`safe_pilco.rollout.controller_policy`),
+    the random policy of the initial rollouts, or a user's function. One instance per episode:
+    :attr:`results` holds one :class:`FilterResult` per call, :meth:`arrays` the per-step arrays
+    saved in a run's ``episodes/NNN.npz``.
+    """
+
+    policy: Callable[[np.ndarray], np.ndarray]
+    safety_filter: SafetyFilter
+    results: list[FilterResult] = field(default_factory=list)
+
+    def __call__(self, state: np.ndarray) -> np.ndarray:
+        result = self.safety_filter.filter(state, self.policy(state))
+        self.results.append(result)
+        return result.action
+
+    @property
+    def interventions(self) -> int:
+        """Number of steps at which the filter changed the proposal."""
+        return sum(r.intervened for r in self.results)
+
+    def arrays(self, steps: int | None = None) -> dict[str, np.ndarray]:
+        """``filter_intervened (T,)``, ``filter_status (T,)`` (index into :data:`STATUSES`),
+        ``filter_slack (T,)``, ``filter_margin (T,)``, ``filter_proposed (T, F)``,
+        ``filter_seconds (T,)`` for the first ``steps`` calls (default: all)."""
+        res = self.results[: len(self.results) if steps is None else steps]
+        F = self.safety_filter.action_dim
+        return {
+            "filter_intervened": np.array([r.intervened for r in res], dtype=bool),
+            "filter_status": np.array([STATUSES.index(r.status) for r in res], dtype=np.int64),
+            "filter_slack": np.array([r.slack for r in res], dtype=np.float64),
+            "filter_margin": np.array([r.margin for r in res], dtype=np.float64),
+            "filter_proposed": np.array([r.proposed for r in res], dtype=np.float64).reshape(-1, F),
+            "filter_seconds": np.array([r.seconds for r in res], dtype=np.float64),
+        }
