@@ -292,7 +292,17 @@ class _InPlaceQP:
     the masked entries into OSQP's CSC values (``Ax``) and updates ``q``, ``l``, ``u`` in place.
     """
 
-    def __init__(self, P: np.ndarray, mask: np.ndarray, **settings: object) -> None:
+    def __init__(
+        self,
+        P: np.ndarray,
+        mask: np.ndarray,
+        *,
+        accept_inaccurate: bool = False,
+        **settings: object,
+    ) -> None:
+        self._accept = (
+            (*_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE) if accept_inaccurate else _SOLVED
+        )
         P_csc = sp.csc_matrix(np.triu(P))
         rows, cols = np.nonzero(mask)
         order = np.lexsort((rows, cols))  # CSC order: by column, then by row
@@ -315,7 +325,7 @@ class _InPlaceQP:
     ) -> tuple[np.ndarray | None, str]:
         self._solver.update(q=q, Ax=A[self._rows, self._cols], l=lo, u=hi)
         res = self._solver.solve(raise_error=False)
-        if res.info.status_val in _SOLVED and res.x is not None and np.isfinite(res.x).all():
+        if res.info.status_val in self._accept and res.x is not None and np.isfinite(res.x).all():
             self.last_dual = np.asarray(res.y, dtype=np.float64)
             return np.asarray(res.x, dtype=np.float64), res.info.status
         return None, res.info.status
