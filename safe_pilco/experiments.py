@@ -58,6 +58,28 @@ DEFAULTS: dict[str, Any] = {
         "decrease": 0.75,
         "relax_below": 0.25,
     },
+    # Run-time safety filter (safe_pilco.filters) on the safety.constraints: every learned
+    # episode's actions pass through it once a model exists; with explore = true the random
+    # rollouts after the first are filtered too, by a GP fitted on the random episodes so far.
+    "filter": {
+        "enabled": False,
+        "confidence": 0.95,
+        "horizon": 1,
+        "slack_penalty": 1e4,
+        "explore": False,
+    },
+    # Chance-constrained GP-MPC (safe_pilco.mpc) instead of policy search in learned episodes:
+    # tracks cost.target; empty state_weights take cost.weights, empty action_weights 0.01.
+    "mpc": {
+        "enabled": False,
+        "horizon": 10,
+        "iterations": 3,
+        "confidence": 0.95,
+        "state_weights": [],
+        "action_weights": [],
+        "terminal_weight": 1.0,
+        "slack_penalty": 1e4,
+    },
     "threads": 2,
 }
 
@@ -133,6 +155,21 @@ _CARTPOLE: dict[str, Any] = {
         ],
     },
     "success": {"type": "final_cost", "steps": 10, "threshold": 0.2},
+}
+
+_OBSTACLE_MPC: dict[str, Any] = {
+    **_OBSTACLE,
+    "name": "obstacle-avoidance-mpc",
+    # no policy search: GP-MPC on the model refitted before every learned episode
+    "safety": {**_OBSTACLE["safety"], "enabled": False},
+    "mpc": {
+        "enabled": True,
+        "horizon": 10,
+        "iterations": 3,
+        "confidence": 0.95,
+        "state_weights": [1.0, 1.0, 0.1, 0.1],
+        "action_weights": [0.05, 0.05],
+    },
 }
 
 BUILTIN: dict[str, dict[str, Any]] = {
@@ -240,6 +277,7 @@ BUILTIN: dict[str, dict[str, Any]] = {
         "safety": {**_LINEAR_CARS["safety"], "enabled": False},
     },
     "obstacle-avoidance": _OBSTACLE,
+    "obstacle-avoidance-mpc": _OBSTACLE_MPC,
     "obstacle-avoidance-multi": {
         **_OBSTACLE,
         "name": "obstacle-avoidance-multi",
@@ -500,11 +538,59 @@ def validate(config: dict[str, Any]) -> None:
         "safety.relax_below",
         "expected in (0, 1]",
     )
+    _validate_filter_and_mpc(config)
     succ = config["success"]
     _check(
         succ["type"] in ("terminated", "final_cost", "no_termination"),
         "success.type",
         f"expected 'terminated', 'final_cost' or 'no_termination', got {succ['type']!r}",
+    )
+
+
+def _validate_filter_and_mpc(config: dict[str, Any]) -> None:
+    filt, mpc = config["filter"], config["mpc"]
+    for table, spec in (("filter", filt), ("mpc", mpc)):
+        _check(isinstance(spec["enabled"], bool), f"{table}.enabled", "expected true or false")
+        if spec["enabled"]:
+            _check(
+                bool(config["safety"]["constraints"]),
+                "safety.constraints",
+                f"expected at least one constraint when {table}.enabled",
+            )
+        c = spec["confidence"]
+        _check(
+            isinstance(c, int | float) and 0 < c < 1, f"{table}.confidence", "expected 0 < 1-δ < 1"
+        )
+        _check(
+            _is_int(spec["horizon"]) and spec["horizon"] >= 1,
+            f"{table}.horizon",
+            "expected an integer >= 1",
+        )
+        p = spec["slack_penalty"]
+        _check(isinstance(p, int | float) and p > 0, f"{table}.slack_penalty", "expected > 0")
+    _check(isinstance(filt["explore"], bool), "filter.explore", "expected true or false")
+    _check(
+        _is_int(mpc["iterations"]) and mpc["iterations"] >= 1,
+        "mpc.iterations",
+        "expected an integer >= 1",
+    )
+    sw = mpc["state_weights"]
+    _check(
+        _numbers(sw) or (isinstance(sw, list) and all(_numbers(row) for row in sw)),
+        "mpc.state_weights",
+        "expected a list of numbers (diagonal) or a list of rows (empty: cost.weights)",
+    )
+    _check(
+        _numbers(mpc["action_weights"]) and all(w > 0 for w in mpc["action_weights"]),
+        "mpc.action_weights",
+        "expected a list of positive numbers (empty: 0.01 per action)",
+    )
+    tw = mpc["terminal_weight"]
+    _check(isinstance(tw, int | float) and tw >= 0, "mpc.terminal_weight", "expected >= 0")
+    _check(
+        not (mpc["enabled"] and config["cost"]["on"] != "state"),
+        "mpc.enabled",
+        "GP-MPC tracks cost.target on the state: expected cost.on = 'state'",
     )
 
 

@@ -68,6 +68,7 @@ __all__ = [
     "FilteredPolicy",
     "GPStepModel",
     "SafetyFilter",
+    "filter_from_config",
     "linearize_constraint",
     "num_halfspaces",
 ]
@@ -715,3 +716,25 @@ class FilteredPolicy:
             "filter_proposed": np.array([r.proposed for r in res], dtype=np.float64).reshape(-1, F),
             "filter_seconds": np.array([r.seconds for r in res], dtype=np.float64),
         }
+
+
+def filter_from_config(
+    config: dict,
+    model: MGPR,
+    constraints: Sequence[Constraint],
+    action_bounds: tuple[Sequence[float], Sequence[float]],
+    normalizer: StateNormalizer | None = None,
+    features: StateFeatures | None = None,
+) -> SafetyFilter:
+    """The :class:`SafetyFilter` of an experiment's ``[filter]`` table (constraints: ``[safety]``)."""
+    spec = config["filter"]
+    return SafetyFilter(
+        model,
+        constraints,
+        spec["confidence"],
+        action_bounds,
+        normalizer=normalizer,
+        features=features,
+        horizon=spec["horizon"],
+        slack_penalty=spec["slack_penalty"],
+    )

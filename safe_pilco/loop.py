@@ -24,10 +24,12 @@ from .controllers import Controller, LinearController, RBFController
 from .costs import Cost, FeatureCost, NormalizedCost, QuadraticCost, SaturatingCost
 from .experiments import ConfigError, to_toml, validate
 from .features import StateFeatures, select
+from .filters import FilteredPolicy, filter_from_config
 from .models import MGPR
+from .mpc import mpc_from_config
 from .pilco import PILCO
 from .risk import RiskEstimator
-from .rollout import Episode, controller_policy, random_policy, rollout, training_pairs
+from .rollout import Episode, Policy, controller_policy, random_policy, rollout, training_pairs
 from .runs import RunDirectory, atomic_write_npz, atomic_write_text, load_npz, metrics_csv, sha256
 from .safe import SafePILCO
 from .transforms import StateNormalizer
@@ -328,19 +330,88 @@ class LearningLoop:
             **extra,
         }
 
+    def _filtered(self, policy: Policy, model: MGPR, normalizer: StateNormalizer) -> FilteredPolicy:
+        """``policy`` behind the run-time safety filter on ``model`` (config table ``filter``)."""
+        space = self.env.action_space
+        bounds = (space.low, space.high)  # type: ignore[attr-defined]
+        filt = filter_from_config(
+            self.config, model, self.constraints, bounds, normalizer, self.features
+        )
+        return FilteredPolicy(policy, filt)
+
+    def _exploration_model(self, index: int) -> tuple[MGPR, StateNormalizer]:
+        """A GP on the random episodes so far, only to filter the next random rollout."""
+        cfg = self.config
+        states = np.concatenate([e.states for e in self.episodes])
+        normalizer = (
+            StateNormalizer.from_data(states, cfg["angle_dims"])
+            if cfg["normalize"]
+            else StateNormalizer.identity(self.state_dim)
+        )
+        X, Y = training_pairs(self.episodes, normalizer, self.features)
+        model = MGPR(X, Y, noise_floor=cfg["model"]["noise_floor"])
+        model.fit(cfg["model"]["restarts"], cfg["model"]["maxiter"], seed=self._seed(index, 5))
+        return model, normalizer
+
+    def _mpc_episode(self, index: int, t0: float, t1: float, extra: dict[str, Any]) -> None:
+        """A learned episode under GP-MPC (no policy search); ``extra``: the model's columns."""
+        assert self.model is not None and self.normalizer is not None
+        space = self.env.action_space
+        bounds = (space.low, space.high)  # type: ignore[attr-defined]
+        mpc = mpc_from_config(
+            self.config, self.model, self.constraints, bounds, self.normalizer, self.features
+        )
+        results = []
+
+        def policy(state: np.ndarray) -> np.ndarray:
+            results.append(mpc.plan(state))
+            return results[-1].action
+
+        episode = rollout(
+            self.env,
+            policy,
+            self.config["horizon"],
+            subs=self.config["subs"],
+            seed=self._seed(index, 2),
+        )
+        t3 = time.perf_counter()
+        arrays = {
+            "mpc_seconds": np.array([r.seconds for r in results]),
+            "mpc_slack": np.array([r.slack for r in results]),
+            "mpc_solved": np.array([r.status == "solved" for r in results]),
+            "mpc_planned_states": np.stack([r.states for r in results]),
+        }
+        row = self._episode_row(
+            index, "learned", episode, rollout_seconds=round(t3 - t1, 3), **extra
+        )
+        self._save(index, episode, arrays, row)
+        self.say(
+            f"episode {index}: model fit {t1 - t0:.1f} s (n = {extra['num_data']}), GP-MPC "
+            f"{1e3 * float(arrays['mpc_seconds'].mean()):.0f} ms per step, realised "
+            f"{row['realised_cost']:.2f}, violations {row['violations']}, success "
+            f"{bool(row['success'])}"
+        )
+
     def _random_episode(self, index: int) -> None:
         t0 = time.perf_counter()
         rng = np.random.default_rng(self._seed(index, 1))
+        policy = random_policy(self.env.action_space, rng)
+        filtered = None
+        if self.config["filter"]["enabled"] and self.config["filter"]["explore"] and index > 0:
+            filtered = self._filtered(policy, *self._exploration_model(index))
         episode = rollout(
             self.env,
-            random_policy(self.env.action_space, rng),
+            filtered or policy,
             self.config["horizon"],
             subs=self.config["subs"],
             seed=self._seed(index, 2),
         )
         seconds = time.perf_counter() - t0
-        row = self._episode_row(index, "random", episode, rollout_seconds=round(seconds, 3))
-        self._save(index, episode, {}, row)
+        extra = {} if filtered is None else {"interventions": filtered.interventions}
+        row = self._episode_row(
+            index, "random", episode, rollout_seconds=round(seconds, 3), **extra
+        )
+        self._save(index, episode, {} if filtered is None else filtered.arrays(), row)
         self.say(
             f"episode {index}: random rollout, {episode.length} steps, realised cost "
             f"{row['realised_cost']:.2f}, violations {row['violations']}"
@@ -369,6 +440,10 @@ class LearningLoop:
             seed=self._seed(index, 3),
         )
         t1 = time.perf_counter()
+        if cfg["mpc"]["enabled"]:
+            fitted = {"model_seconds": round(t1 - t0, 3), "num_data": int(X.shape[0])}
+            fitted["log_evidence"] = round(float(fit.log_marginal_likelihood.sum()), 3)
+            return self._mpc_episode(index, t0, t1, fitted)
         pilco = pilco_of(self)
         restarts = cfg["policy"]["initial_restarts"] if first else cfg["policy"]["restarts"]
         estimator = None
@@ -434,9 +509,18 @@ class LearningLoop:
             )
             return
         policy = controller_policy(self.controller, self.normalizer, self.features)
+        filtered = None
+        if cfg["filter"]["enabled"]:
+            filtered = self._filtered(policy, self.model, self.normalizer)
         episode = rollout(
-            self.env, policy, cfg["horizon"], subs=cfg["subs"], seed=self._seed(index, 2)
+            self.env,
+            filtered or policy,
+            cfg["horizon"],
+            subs=cfg["subs"],
+            seed=self._seed(index, 2),
         )
+        if filtered is not None:
+            extra["interventions"] = filtered.interventions
         t3 = time.perf_counter()
         predictions = {
             "predicted_means": raw_means.numpy(),
@@ -446,6 +530,8 @@ class LearningLoop:
         }
         if risk is not None:
             predictions["predicted_violation_prob"] = risk.per_step.numpy()
+        if filtered is not None:
+            predictions |= filtered.arrays()
         row = self._episode_row(
             index, "learned", episode, rollout_seconds=round(t3 - t2, 3), **extra
         )

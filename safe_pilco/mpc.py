@@ -16,7 +16,8 @@ sequential quadratic programming (a few iterations, each one QP solved by OSQP):
   tightened by the predicted standard deviation, ``aᵀ x_k <= b - z_{1-δ} sqrt(aᵀ Σ_k a) + s``,
   ``k = 1..H``, with slacks ``s >= 0`` penalised by ``ρ Σ s + ε‖s‖²`` (soft constraints: the QP
   is always feasible; a positive slack is reported). Each QP is solved first with the slacks
-  fixed at zero (hard constraints) and, only if that fails, again with free slacks. Actions are bounded, ``lo <= u_k <= hi``.
+  fixed at zero (hard constraints) and, only if that fails, again with free slacks. Actions
+  are bounded, ``lo <= u_k <= hi``.
 * **Cost**: quadratic tracking, ``Σ_{k=1}^{H} (x_k - r)ᵀ Q_k (x_k - r) + Σ_{k=0}^{H-1} u_kᵀ R u_k``
   with ``Q_H = terminal_weight · Q``.
 
@@ -41,7 +42,7 @@ from .filters import _OSQP_SETTINGS, GPStepModel, _InPlaceQP, linearize_constrai
 from .models import MGPR
 from .transforms import StateNormalizer
 
-__all__ = ["GPMPC", "MPCResult"]
+__all__ = ["GPMPC", "MPCResult", "mpc_from_config"]
 
 
 @dataclass
@@ -340,3 +341,43 @@ def _matrix(value: object, n: int, name: str, *, definite: bool) -> np.ndarray:
             f"{name}: expected a symmetric {kind} matrix (smallest eigenvalue {smallest:.3g})"
         )
     return M
+
+
+def mpc_from_config(
+    config: dict,
+    model: MGPR,
+    constraints: Sequence[Constraint],
+    action_bounds: tuple[Sequence[float], Sequence[float]],
+    normalizer: StateNormalizer | None = None,
+    features: StateFeatures | None = None,
+) -> GPMPC:
+    """The :class:`GPMPC` of an experiment's ``[mpc]`` table.
+
+    The reference is ``cost.target``; empty ``mpc.state_weights`` take ``cost.weights`` (a
+    diagonal or a matrix on the state), empty ``mpc.action_weights`` 0.01 per action.
+    Invalid weights raise :class:`~safe_pilco.experiments.ConfigError` naming the key.
+    """
+    from .experiments import ConfigError
+
+    spec, cost = config["mpc"], config["cost"]
+    F = len(np.asarray(action_bounds[0]).reshape(-1))
+    state_weights = spec["state_weights"] or cost["weights"]
+    try:
+        return GPMPC(
+            model,
+            constraints,
+            cost["target"],
+            state_weights,
+            spec["action_weights"] or [0.01] * F,
+            action_bounds,
+            horizon=spec["horizon"],
+            confidence=spec["confidence"],
+            iterations=spec["iterations"],
+            terminal_weight=spec["terminal_weight"],
+            slack_penalty=spec["slack_penalty"],
+            normalizer=normalizer,
+            features=features,
+        )
+    except ValueError as exc:
+        key = "mpc.state_weights" if "state_weights" in str(exc) else "mpc"
+        raise ConfigError(f"{key}: {exc}") from exc

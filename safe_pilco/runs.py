@@ -47,6 +47,7 @@ METRIC_FIELDS = [
     "rejected_candidates",
     "penalty",
     "decision",
+    "interventions",
 ]
 
 

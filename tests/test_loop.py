@@ -118,3 +118,30 @@ def test_unknown_config_key_is_named() -> None:
         load_experiment("mountain-car", ["policy.max_iter=3"])
     with pytest.raises(ConfigError, match="horizon"):
         load_experiment("mountain-car", ["horizon=-1"])
+
+
+def test_filter_and_mpc_hooks_record_interventions_and_plans(tmp_path: Path) -> None:
+    short = ["horizon=8", "random_rollouts=2", "iterations=1", "model.restarts=1"]
+    short += ["model.maxiter=30", "threads=1"]
+    pilco = ["controller.num_basis=5", "policy.maxiter=3", "policy.initial_restarts=1"]
+    hooks = ["safety.enabled=false", "filter.enabled=true", "filter.explore=true"]
+    filtered = load_experiment("obstacle-avoidance", [*short, *pilco, *hooks])
+    rows = run_experiment(filtered, tmp_path / "filtered", progress=lambda _m: None)
+    metrics = read_metrics(tmp_path / "filtered")
+    assert metrics[0]["interventions"] == ""  # no model before the first episode
+    for i in (1, 2):  # the second random rollout and the learned one are filtered
+        ep = load_npz(tmp_path / "filtered" / "episodes" / f"{i:03d}.npz")
+        assert ep["filter_intervened"].shape == (int(metrics[i]["steps"]),)
+        assert int(metrics[i]["interventions"]) == int(ep["filter_intervened"].sum())
+        unchanged = ~ep["filter_intervened"]
+        np.testing.assert_allclose(ep["actions"][unchanged], ep["filter_proposed"][unchanged])
+    assert rows[-1]["kind"] == "learned"
+
+    mpc = load_experiment("obstacle-avoidance-mpc", [*short, "mpc.horizon=5"])
+    run_experiment(mpc, tmp_path / "mpc", progress=lambda _m: None)
+    metrics = read_metrics(tmp_path / "mpc")
+    assert [r["kind"] for r in metrics] == ["random", "random", "learned"]
+    ep = load_npz(tmp_path / "mpc" / "episodes" / "002.npz")
+    assert ep["mpc_planned_states"].shape == (8, 6, 4)
+    np.testing.assert_allclose(ep["mpc_planned_states"][:, 0], ep["states"][:-1])
+    assert ep["mpc_solved"].all()
