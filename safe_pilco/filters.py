@@ -34,7 +34,9 @@ Fallbacks (never an exception inside :meth:`SafetyFilter.filter`):
 2. otherwise the hard QP is solved with OSQP (``status="solved"``);
 3. if it is infeasible (or OSQP fails), a soft QP with slacks ``s >= 0`` on every chance
    constraint and the penalty ``ρ Σ_j s_j + ε‖s‖²`` (``ρ = slack_penalty``, large) is solved; it
-   is always feasible (``status="soft"``, ``slack = max_j s_j``);
+   is always feasible (``status="soft"``, ``slack = max_j s_j``). OSQP solves it first; where
+   OSQP stalls on it (it is nearly a linear programme), the same problem is solved by an
+   interior-point method (Clarabel, through a DPP cvxpy problem built on first use);
 4. if that also fails (or the model evaluation raises), the user's ``backup`` action (a fixed
    action or a function of the state), else the proposal projected onto the action bounds, is
    returned (``status="backup"``; ``message`` says why).
@@ -77,6 +79,9 @@ __all__ = [
 STATUSES = ("unchanged", "solved", "soft", "backup")
 
 _SOLVED = (osqp.SolverStatus.OSQP_SOLVED,)
+
+#: Weight ε of the quadratic slack term ε‖s‖² of the soft QP (relative to W), beside ρ Σ s.
+SOFT_QUADRATIC = 1e-6
 
 
 # ------------------------------------------------------------------------------ the GP model
@@ -480,7 +485,7 @@ class SafetyFilter:
         mask = np.vstack([np.eye(F, dtype=bool), np.ones((m, F), dtype=bool)])
         self._hard = _InPlaceQP(2.0 * W, mask, **_OSQP_SETTINGS)
         # soft QP in (u, s): rows [I 0; G -I; 0 I]
-        eps = 1e-6 * float(np.abs(W).max())
+        eps = SOFT_QUADRATIC * float(np.abs(W).max())
         P_soft = np.zeros((F + m, F + m))
         P_soft[:F, :F] = 2.0 * W
         P_soft[F:, F:] = 2.0 * eps * np.eye(m)
@@ -489,7 +494,12 @@ class SafetyFilter:
         mask_soft[F : F + m, :F] = True
         mask_soft[F : F + m, F:] = np.eye(m, dtype=bool)
         mask_soft[F + m :, F:] = np.eye(m, dtype=bool)
-        self._soft = _InPlaceQP(P_soft, mask_soft, **_OSQP_SETTINGS)
+        # the soft QP is always feasible; its slack penalty makes OSQP converge slowly, so it
+        # runs at looser tolerances and accepts "solved inaccurate"
+        soft_settings = {**_OSQP_SETTINGS, "eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 2000}
+        self._soft = _InPlaceQP(P_soft, mask_soft, accept_inaccurate=True, **soft_settings)
+        self._soft_eps = eps
+        self._cvx: tuple | None = None
 
     # --------------------------------------------------------------------------- pieces
     def chance_constraints(
@@ -544,14 +554,14 @@ class SafetyFilter:
         Returns ``(action or None, slack or None, "solved" | "soft" | OSQP's status)``.
         """
         F, m = self.action_dim, self.num_rows
-        # rows scaled to unit norm: OSQP's tolerances then hold in units of u
+        # hard QP rows scaled to unit norm: OSQP's tolerances then hold in units of u (the soft
+        # QP keeps the rows unscaled: its slacks are in the units of b)
         norms = np.linalg.norm(G, axis=1)
         scale = np.where(norms > 1e-12, 1.0 / np.where(norms > 1e-12, norms, 1.0), 1.0)
-        G, h = G * scale[:, None], h * scale
         Wup = self.weights @ proposed
-        A_hard = np.vstack([np.eye(F), G])
+        A_hard = np.vstack([np.eye(F), G * scale[:, None]])
         lo = np.concatenate([self.low, np.full(m, -np.inf)])
-        hi = np.concatenate([self.high, h])
+        hi = np.concatenate([self.high, h * scale])
         u, status = self._hard.solve(-2.0 * Wup, A_hard, lo, hi)
         if u is not None:
             u = _refine(u, self._hard.last_dual, self.weights, proposed, A_hard, lo, hi)
@@ -567,9 +577,42 @@ class SafetyFilter:
         hi = np.concatenate([self.high, h, np.full(m, np.inf)])
         v, soft_status = self._soft.solve(q, A_soft, lo, hi)
         if v is not None:
-            slack = np.maximum(v[F:], 0.0) / scale  # in the units of the unscaled rows
+            slack = np.maximum(v[F:], 0.0)
             return np.clip(v[:F], self.low, self.high), slack, "soft"
-        return None, None, f"hard QP: {status}; soft QP: {soft_status}"
+        # OSQP (first order) can stall on this nearly-linear programme: solve the same soft QP
+        # with an interior-point method (Clarabel through a DPP cvxpy problem built once)
+        u_ip, s_ip, ip_status = self._soft_interior_point(proposed, G, h)
+        if u_ip is not None and s_ip is not None:
+            return np.clip(u_ip, self.low, self.high), np.maximum(s_ip, 0.0), "soft"
+        return None, None, f"hard QP: {status}; soft QP: {soft_status}; {ip_status}"
+
+    def _soft_interior_point(
+        self, proposed: np.ndarray, G: np.ndarray, h: np.ndarray
+    ) -> tuple[np.ndarray | None, np.ndarray | None, str]:
+        import cvxpy as cp
+
+        F, m = self.action_dim, self.num_rows
+        if self._cvx is None:
+            u, s = cp.Variable(F), cp.Variable(m)
+            G_p, h_p, p_p = cp.Parameter((m, F)), cp.Parameter(m), cp.Parameter(F)
+            L = np.linalg.cholesky(self.weights)
+            objective = cp.sum_squares(L.T @ (u - p_p)) + self.slack_penalty * cp.sum(s)
+            objective = objective + self._soft_eps * cp.sum_squares(s)
+            rows = [G_p @ u - s <= h_p, s >= 0, u >= self.low, u <= self.high]
+            problem = cp.Problem(cp.Minimize(objective), rows)
+            if not problem.is_dpp():  # pragma: no cover - the construction above is DPP
+                raise AssertionError("the soft QP is not DPP")
+            self._cvx = (problem, u, s, G_p, h_p, p_p)
+        problem, u, s, G_p, h_p, p_p = self._cvx
+        G_p.value, p_p.value = G, proposed
+        h_p.value = np.where(np.isfinite(h), h, 1e12)
+        try:
+            problem.solve(solver="CLARABEL")
+        except Exception as exc:
+            return None, None, f"interior point: {type(exc).__name__}: {exc}"
+        if problem.status in ("optimal", "optimal_inaccurate") and u.value is not None:
+            return np.asarray(u.value, dtype=np.float64), np.asarray(s.value), problem.status
+        return None, None, f"interior point: {problem.status}"
 
     def _backup(self, state: np.ndarray, proposed: np.ndarray) -> np.ndarray:
         if self.backup is None:
