@@ -91,11 +91,12 @@ def test_soft_qp_is_used_when_the_constraints_conflict(gp: MGPR) -> None:
     # the L1 penalty makes u_0 as small as the bounds allow; u_1 is left as proposed
     np.testing.assert_allclose(u, [-1.0, 0.3], atol=1e-5)
     np.testing.assert_allclose(slack, [1.0], atol=1e-5)
-    # the interior-point fallback of the soft QP solves the same problem
+    # the interior-point fallback of the soft QP solves the same problem (Clarabel's default
+    # gap tolerance 1e-8 is relative to an objective of size ρ = 1e4: ~1e-4 absolute)
     u_ip, s_ip, ip_status = filt._soft_interior_point(np.array([0.5, 0.3]), G, h)
     assert ip_status == "optimal" and u_ip is not None and s_ip is not None
-    np.testing.assert_allclose(u_ip, u, atol=1e-5)
-    np.testing.assert_allclose(s_ip, slack, atol=1e-5)
+    np.testing.assert_allclose(u_ip, u, atol=1e-4)
+    np.testing.assert_allclose(s_ip, slack, atol=1e-4)
     assert filt._cvx is not None and filt._cvx[0].is_dpp()
 
 
