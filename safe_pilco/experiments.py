@@ -40,8 +40,14 @@ DEFAULTS: dict[str, Any] = {
         "maxiter": 100,
         "noise_floor": 1e-6,
         "max_data": 0,
+        # "exact" (MGPR), "sparse" (FITC SparseMGPR with `inducing` points), or "auto": sparse
+        # once the data exceed `sparse_above` transitions
+        "type": "auto",
+        "inducing": 300,
+        "sparse_above": 1000,
     },
-    "policy": {"maxiter": 50, "restarts": 1, "initial_restarts": 2},
+    # batched: optimise the restarts together in one batched propagation (PILCO.optimize_policy)
+    "policy": {"maxiter": 50, "restarts": 1, "initial_restarts": 2, "batched": False},
     "success": {"type": "terminated", "steps": 10, "threshold": 0.2},
     # Safe-PILCO: constraints (g(x) <= 0 safe, raw state units) and the accept/reject rule.
     # Each constraint is a table: {type = "box", low = [...], high = [...], dims = [...],
@@ -234,7 +240,8 @@ BUILTIN: dict[str, dict[str, Any]] = {
                 [0, 0, 0, 0, 0, 0, 0, 0, 1.44, 1.44],
             ],
         },
-        "model": {"max_data": 1500},
+        # PILCO's setting for this task: a sparse GP with 400 inducing inputs
+        "model": {"max_data": 1500, "inducing": 400},
         "success": {"type": "final_cost", "steps": 20, "threshold": 0.2},
     },
     "unicycle": {
@@ -271,6 +278,32 @@ BUILTIN: dict[str, dict[str, Any]] = {
         },
     },
     "linear-cars": _LINEAR_CARS,
+    # gymnasium's MuJoCo Swimmer-v5 (optional extra [mujoco]); state
+    # [x, θ, φ1, φ2, ẋ, ẏ, θ̇, φ̇1, φ̇2], joint angles φ kept within ±95° (Safe-PILCO's swimmer).
+    "safe-swimmer": {
+        "name": "safe-swimmer",
+        "env": "SafePilco/SafeSwimmer-v0",
+        "horizon": 25,
+        "subs": 2,
+        "random_rollouts": 2,
+        "iterations": 12,
+        "normalize": True,
+        # gymnasium's reset noise is uniform on ±0.1: standard deviation 0.1 / √3
+        "initial_state": {"mean": [0.0] * 9, "std": [0.0577] * 9},
+        "controller": {"type": "rbf", "num_basis": 30, "max_action": [1.0, 1.0]},
+        # swim forward: a saturating cost pulling the tip to x = 1 m (width 1 m)
+        "cost": {"target": [1.0] + [0.0] * 8, "weights": [1.0] + [0.0] * 8},
+        "success": {"type": "final_cost", "steps": 5, "threshold": 0.2},
+        "safety": {
+            "enabled": True,
+            # |φ1|, |φ2| <= 95° = 1.6581 rad
+            "constraints": [
+                {"type": "box", "low": [-1.6581, -1.6581], "high": [1.6581, 1.6581], "dims": [2, 3]}
+            ],
+            "threshold": 0.2,
+            "penalty": 10.0,
+        },
+    },
     "linear-cars-unsafe": {
         **_LINEAR_CARS,
         "name": "linear-cars-unsafe",
@@ -485,9 +518,25 @@ def validate(config: dict[str, Any]) -> None:
         "model.max_data",
         "expected an integer >= 0 (0: no limit)",
     )
+    _check(
+        model["type"] in ("auto", "exact", "sparse"),
+        "model.type",
+        f"expected 'auto', 'exact' or 'sparse', got {model['type']!r}",
+    )
+    _check(
+        _is_int(model["inducing"]) and model["inducing"] >= 1,
+        "model.inducing",
+        "expected an integer >= 1",
+    )
+    _check(
+        _is_int(model["sparse_above"]) and model["sparse_above"] >= 0,
+        "model.sparse_above",
+        "expected an integer >= 0",
+    )
     pol = config["policy"]
     for key in ("maxiter", "restarts", "initial_restarts"):
         _check(_is_int(pol[key]) and pol[key] >= 1, f"policy.{key}", "expected an integer >= 1")
+    _check(isinstance(pol["batched"], bool), "policy.batched", "expected true or false")
     safety = config["safety"]
     _check(isinstance(safety["enabled"], bool), "safety.enabled", "expected true or false")
     if safety["enabled"]:

@@ -294,3 +294,20 @@ def test_random_policy_in_obstacle_navigation_violates_less_when_filtered() -> N
     assert violations["none"] > 0
     assert violations[5] < violations["none"]
     assert violations[1] <= violations["none"]
+
+
+def test_gp_step_model_works_with_the_sparse_gp(gp: MGPR) -> None:
+    from safe_pilco.models import SparseMGPR
+
+    sparse = SparseMGPR(gp.X, gp.Y, num_inducing=20)
+    step = GPStepModel(sparse)
+    x = torch.tensor([[0.5, -0.2, 0.3, 0.1]], dtype=torch.float64)
+    u = torch.tensor([[0.2, -0.4]], dtype=torch.float64)
+    mean, var, _, ju = step.linearize(x, u)
+    m_ref, v_ref = sparse.predict(torch.cat([x, u], -1))
+    torch.testing.assert_close(mean, x + m_ref)
+    torch.testing.assert_close(var, v_ref + sparse.noise_variance.detach())
+    eps = 1e-4
+    e = torch.tensor([eps, 0.0], dtype=torch.float64)
+    fd = (step.predict(x, u + e)[0] - step.predict(x, u - e)[0]) / (2 * eps)
+    torch.testing.assert_close(ju[..., 0], fd, atol=1e-7, rtol=1e-5)

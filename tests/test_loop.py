@@ -145,3 +145,32 @@ def test_filter_and_mpc_hooks_record_interventions_and_plans(tmp_path: Path) -> 
     assert ep["mpc_planned_states"].shape == (8, 6, 4)
     np.testing.assert_allclose(ep["mpc_planned_states"][:, 0], ep["states"][:-1])
     assert ep["mpc_solved"].all()
+
+
+def test_auto_model_switches_to_the_sparse_gp_and_resumes_it(tmp_path: Path) -> None:
+    # 2 random episodes of 6 steps: n = 12 at the first learned episode, 18 at the second
+    config = load_experiment(
+        "mountain-car",
+        [*TINY, "iterations=2", "model.sparse_above=15", "model.inducing=8"],
+    )
+    run_experiment(config, tmp_path / "run", progress=lambda _m: None)
+    rows = read_metrics(tmp_path / "run")
+    assert [r["model_type"] for r in rows] == ["", "", "exact", "sparse-8"]
+    model = load_npz(tmp_path / "run" / "checkpoint" / "model.npz")
+    assert model["inducing"].shape == (8, 3)  # (M, state + action)
+    from safe_pilco.loop import load_run
+    from safe_pilco.models import SparseMGPR
+
+    loop = load_run(tmp_path / "run")
+    assert isinstance(loop.model, SparseMGPR)
+    np.testing.assert_array_equal(loop.model.inducing.detach().numpy(), model["inducing"])
+
+
+def test_batched_policy_restarts_run_in_the_loop(tmp_path: Path) -> None:
+    config = load_experiment(
+        "mountain-car", [*TINY, "iterations=1", "policy.initial_restarts=3", "policy.batched=true"]
+    )
+    rows = run_experiment(config, tmp_path / "run", progress=lambda _m: None)
+    assert rows[-1]["kind"] == "learned" and np.isfinite(rows[-1]["predicted_cost"])
+    ctrl = load_npz(tmp_path / "run" / "checkpoint" / "controller.npz")
+    assert ctrl["centres"].shape == (5, 2)  # a single (unbatched) controller is kept
