@@ -48,6 +48,7 @@ METRIC_FIELDS = [
     "penalty",
     "decision",
     "model_type",
+    "interventions",
 ]
 
 
