@@ -26,7 +26,7 @@ def _summary(rows: list[dict], out: Path) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from .experiments import load_experiment
+    from .experiments import ConfigError, load_experiment
     from .loop import run_experiment
 
     overrides = list(args.set or [])
@@ -34,6 +34,8 @@ def _run(args: argparse.Namespace) -> int:
         overrides.append(f"seed={args.seed}")
     config = load_experiment(args.experiment, overrides)
     out = Path(args.out) if args.out else Path("runs") / f"{config['name']}-seed{config['seed']}"
+    if not args.out and not out.resolve().is_relative_to(Path("runs").resolve()):
+        raise ConfigError(f"name: {config['name']!r} would put the run directory outside runs/")
     rows = run_experiment(config, out)
     _summary(rows, out)
     return 0

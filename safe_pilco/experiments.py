@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import copy
 import math
+import re
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -408,6 +409,10 @@ def load_experiment(name_or_path: str, overrides: list[str] | None = None) -> di
     return config
 
 
+#: A run name: it becomes a folder name under ``runs/``, so no separators and no leading dot.
+_NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9._-]{0,127}")
+
+
 def _check(cond: bool, key: str, message: str) -> None:
     if not cond:
         raise ConfigError(f"{key}: {message}")
@@ -415,6 +420,11 @@ def _check(cond: bool, key: str, message: str) -> None:
 
 def _is_int(v: Any) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _number(v: Any) -> bool:
+    """A finite int or float (not a bool)."""
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
 
 
 def _numbers(v: Any) -> bool:
@@ -429,9 +439,10 @@ def validate(config: dict[str, Any]) -> None:
         isinstance(config["env"], str) and bool(config["env"]), "env", "expected an environment id"
     )
     _check(
-        isinstance(config["name"], str) and bool(config["name"]),
+        isinstance(config["name"], str) and bool(_NAME.fullmatch(config["name"])),
         "name",
-        "expected a non-empty string",
+        "expected a plain name of letters, digits, '.', '_' and '-' that does not start with '.' "
+        f"(it names the run directory; no path separators), got {config['name']!r}",
     )
     for key in ("seed", "horizon", "subs", "random_rollouts", "iterations", "threads"):
         _check(_is_int(config[key]), key, f"expected an integer, got {config[key]!r}")
@@ -509,7 +520,7 @@ def validate(config: dict[str, Any]) -> None:
         "expected an integer >= 1",
     )
     _check(
-        isinstance(model["noise_floor"], int | float) and model["noise_floor"] >= 0,
+        _number(model["noise_floor"]) and model["noise_floor"] >= 0,
         "model.noise_floor",
         "expected a number >= 0",
     )
@@ -553,12 +564,12 @@ def validate(config: dict[str, Any]) -> None:
                 "expected a table with type 'box', 'halfspace' or 'circle'",
             )
     _check(
-        isinstance(safety["threshold"], int | float) and 0 < safety["threshold"] < 1,
+        _number(safety["threshold"]) and 0 < safety["threshold"] < 1,
         "safety.threshold",
         "expected 0 < ε < 1",
     )
     _check(
-        isinstance(safety["penalty"], int | float) and safety["penalty"] > 0,
+        _number(safety["penalty"]) and safety["penalty"] > 0,
         "safety.penalty",
         "expected λ > 0",
     )
@@ -573,17 +584,17 @@ def validate(config: dict[str, Any]) -> None:
         "expected an integer >= 1",
     )
     _check(
-        isinstance(safety["increase"], int | float) and safety["increase"] > 1,
+        _number(safety["increase"]) and safety["increase"] > 1,
         "safety.increase",
         "expected > 1",
     )
     _check(
-        isinstance(safety["decrease"], int | float) and 0 < safety["decrease"] <= 1,
+        _number(safety["decrease"]) and 0 < safety["decrease"] <= 1,
         "safety.decrease",
         "expected in (0, 1]",
     )
     _check(
-        isinstance(safety["relax_below"], int | float) and 0 < safety["relax_below"] <= 1,
+        _number(safety["relax_below"]) and 0 < safety["relax_below"] <= 1,
         "safety.relax_below",
         "expected in (0, 1]",
     )
@@ -594,6 +605,10 @@ def validate(config: dict[str, Any]) -> None:
         "success.type",
         f"expected 'terminated', 'final_cost' or 'no_termination', got {succ['type']!r}",
     )
+    _check(
+        _is_int(succ["steps"]) and succ["steps"] >= 1, "success.steps", "expected an integer >= 1"
+    )
+    _check(_number(succ["threshold"]), "success.threshold", "expected a finite number")
 
 
 def _validate_filter_and_mpc(config: dict[str, Any]) -> None:

@@ -7,11 +7,18 @@ Layout of a run directory::
     data.npz             every transition of the finished episodes
     episodes/NNN.npz     each episode's trajectory and, for learned episodes, its predictions
     checkpoint/          state.json (progress, metrics rows, checksums of the files beside it),
-                         model.npz, controller.npz, normalizer.json
+                         model.npz, controller.npz, last_accepted.npz
+    checkpoint.prev/     the previous checkpoint generation (same files)
 
 Every file is written to a temporary name and moved into place with ``os.replace`` (atomic on
-POSIX). ``checkpoint/state.json`` is written last and lists the SHA-256 of the other checkpoint
-files, so a checkpoint is either complete or ignored. Everything is plain arrays (``.npz`` loaded
+POSIX). A checkpoint generation is written whole into ``checkpoint.new/`` (``state.json`` last,
+listing the SHA-256 of the other files) and then rotated in: ``checkpoint.prev/`` is removed,
+``checkpoint/`` is renamed to ``checkpoint.prev/`` and ``checkpoint.new/`` to ``checkpoint/``
+(each a single atomic rename). A crash at any point leaves at least one complete generation.
+:meth:`RunDirectory.read_checkpoint` verifies ``checkpoint/`` against its checksums and, when it
+is missing, truncated, corrupted or refused, warns (naming the file) and falls back to
+``checkpoint.prev/``; at most one episode is then recomputed, identically (the loop's randomness
+is a function of the seed and the episode index). Everything is plain arrays (``.npz`` loaded
 with ``allow_pickle=False``), JSON or TOML: loading a run never executes code from it.
 """
 
@@ -22,7 +29,10 @@ import hashlib
 import io
 import json
 import os
+import shutil
 import tempfile
+import warnings
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -86,9 +96,31 @@ def atomic_write_npz(path: Path, arrays: dict[str, np.ndarray]) -> str:
 
 
 def load_npz(path: Path) -> dict[str, np.ndarray]:
-    """Load a ``.npz`` of plain arrays (pickled objects are refused)."""
-    with np.load(path, allow_pickle=False) as data:
-        return {k: data[k] for k in data.files}
+    """Load a ``.npz`` of plain arrays.
+
+    Pickled objects (object arrays) are refused, never unpickled. Raises :class:`ValueError`
+    naming ``path`` when the file holds pickled objects or is not a readable ``.npz``.
+    """
+    try:
+        data = np.load(path, allow_pickle=False)
+        if not isinstance(data, np.lib.npyio.NpzFile):
+            raise ValueError("expected an .npz archive of arrays, got a single array")
+        with data:
+            return {k: data[k] for k in data.files}
+    except ValueError as exc:
+        if "pickled" in str(exc):
+            raise ValueError(
+                f"{path}: refused: not an .npz archive of arrays (a pickle or an unknown format; "
+                "run files are never unpickled)"
+            ) from exc
+        if "Object arrays" in str(exc):
+            raise ValueError(
+                f"{path}: refused: it holds pickled Python objects (object arrays); run files "
+                "contain plain numeric arrays only and are never unpickled"
+            ) from exc
+        raise ValueError(f"{path}: not a valid .npz file of arrays ({exc})") from exc
+    except (OSError, EOFError, zipfile.BadZipFile, KeyError) as exc:
+        raise ValueError(f"{path}: not a readable .npz file ({type(exc).__name__}: {exc})") from exc
 
 
 def sha256(path: Path) -> str:
@@ -122,7 +154,17 @@ class RunDirectory:
 
     @property
     def checkpoint_dir(self) -> Path:
+        """The current checkpoint generation."""
         return self.root / "checkpoint"
+
+    @property
+    def previous_checkpoint_dir(self) -> Path:
+        """The previous checkpoint generation (the fallback)."""
+        return self.root / "checkpoint.prev"
+
+    @property
+    def _new_checkpoint_dir(self) -> Path:
+        return self.root / "checkpoint.new"
 
     def episode_path(self, index: int) -> Path:
         return self.root / "episodes" / f"{index:03d}.npz"
@@ -130,31 +172,98 @@ class RunDirectory:
     def write_checkpoint(
         self, state: dict[str, Any], arrays: dict[str, dict[str, np.ndarray]]
     ) -> None:
-        """Write ``arrays[name]`` as ``checkpoint/name.npz``, then ``state.json`` with checksums."""
+        """Write a new checkpoint generation: ``arrays[name]`` as ``name.npz``, then
+        ``state.json`` with their checksums, in ``checkpoint.new/``; then rotate it in
+        (``checkpoint/`` becomes ``checkpoint.prev/``). See the module doc for the crash safety.
+        """
+        new, current, prev = (
+            self._new_checkpoint_dir,
+            self.checkpoint_dir,
+            self.previous_checkpoint_dir,
+        )
+        if new.exists():  # left by an interrupted write: never read, replaced now
+            shutil.rmtree(new)
         checksums = {}
         for name, content in arrays.items():
-            checksums[f"{name}.npz"] = atomic_write_npz(
-                self.checkpoint_dir / f"{name}.npz", content
-            )
+            checksums[f"{name}.npz"] = atomic_write_npz(new / f"{name}.npz", content)
         state = dict(state, checksums=checksums)
-        atomic_write_text(self.checkpoint_dir / "state.json", json.dumps(state, indent=1))
+        atomic_write_text(new / "state.json", json.dumps(state, indent=1))
+        _fsync_dir(new)
+        if current.exists():
+            if prev.exists():
+                shutil.rmtree(prev)
+            os.replace(current, prev)
+        os.replace(new, current)
+        _fsync_dir(self.root)
 
     def read_checkpoint(self) -> tuple[dict[str, Any], dict[str, dict[str, np.ndarray]]] | None:
-        """The last complete checkpoint, or ``None`` if there is none.
+        """The newest checkpoint generation that verifies, or ``None`` if there is none.
 
-        Raises :class:`ValueError` when a file does not match the checksum in ``state.json``.
+        ``checkpoint/`` is tried first, then ``checkpoint.prev/``; falling back emits a
+        :class:`CheckpointWarning` naming the file that failed. Raises :class:`ValueError`
+        (naming each file and its problem) when generations exist but none verifies.
         """
-        state_path = self.checkpoint_dir / "state.json"
-        if not state_path.exists():
-            return None
-        try:
-            state = json.loads(state_path.read_text())
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{state_path}: corrupted checkpoint state ({exc})") from exc
-        arrays = {}
-        for filename, digest in state.get("checksums", {}).items():
-            path = self.checkpoint_dir / filename
-            if not path.exists() or sha256(path) != digest:
-                raise ValueError(f"{path}: missing or does not match its checksum in state.json")
-            arrays[filename.removesuffix(".npz")] = load_npz(path)
-        return state, arrays
+        problems: list[str] = []
+        for folder in (self.checkpoint_dir, self.previous_checkpoint_dir):
+            if not folder.exists():
+                if folder == self.checkpoint_dir and self.previous_checkpoint_dir.exists():
+                    problems.append(f"{folder}: missing")
+                continue
+            try:
+                loaded = _read_generation(folder)
+            except ValueError as exc:
+                problems.append(str(exc))
+                continue
+            if problems:
+                warnings.warn(
+                    f"{problems[-1]}; resuming from the previous checkpoint {folder}",
+                    CheckpointWarning,
+                    stacklevel=2,
+                )
+            return loaded
+        if problems:
+            raise ValueError("no usable checkpoint: " + "; ".join(problems))
+        return None
+
+
+class CheckpointWarning(RuntimeWarning):
+    """A checkpoint generation failed verification and an older one is used instead."""
+
+
+def _fsync_dir(path: Path) -> None:
+    """Flush a folder's entries (renames) to disk where the platform allows it."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _read_generation(folder: Path) -> tuple[dict[str, Any], dict[str, dict[str, np.ndarray]]]:
+    """Read and verify one checkpoint generation; :class:`ValueError` names the bad file."""
+    state_path = folder / "state.json"
+    if not state_path.exists():
+        raise ValueError(f"{state_path}: missing (incomplete checkpoint)")
+    try:
+        state = json.loads(state_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{state_path}: corrupted checkpoint state ({exc})") from exc
+    checksums = state.get("checksums") if isinstance(state, dict) else None
+    if not isinstance(checksums, dict) or not all(
+        isinstance(k, str) and isinstance(v, str) for k, v in checksums.items()
+    ):
+        raise ValueError(f"{state_path}: corrupted checkpoint state (no table of checksums)")
+    arrays = {}
+    for filename, digest in checksums.items():
+        path = folder / filename
+        if Path(filename).name != filename or not filename.endswith(".npz"):
+            raise ValueError(f"{state_path}: refused file name {filename!r} in its checksums")
+        if not path.exists() or sha256(path) != digest:
+            raise ValueError(f"{path}: missing or does not match its checksum in state.json")
+        arrays[filename.removesuffix(".npz")] = load_npz(path)
+    return state, arrays

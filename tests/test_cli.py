@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -61,3 +62,24 @@ def test_run_help_and_config_errors(capsys: pytest.CaptureFixture[str], tmp_path
     assert "horizon" in capsys.readouterr().err
     assert main(["resume", str(tmp_path / "nothing-here")]) == 2
     assert "not a run directory" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name", ["../../escaped", "/tmp/escaped-abs", "..", "a/b"])
+def test_a_malicious_run_name_cannot_write_outside_runs(
+    name: str, tmp_path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    work = tmp_path / "work" / "deep"
+    work.mkdir(parents=True)
+    monkeypatch.chdir(work)
+    config = tmp_path / "evil.toml"
+    config.write_text(
+        f'name = "{name}"\nenv = "SafePilco/MountainCarFixedStart-v0"\n'
+        "horizon = 3\niterations = 0\n"
+        "[initial_state]\nmean = [-0.5, 0.0]\nstd = [0.05, 0.005]\n"
+        "[cost]\ntarget = [0.5, 0.0]\nweights = [8.0, 0.0]\n"
+    )
+    before = sorted(p for p in tmp_path.rglob("*"))
+    assert main(["run", str(config)]) == 2
+    assert "configuration error: name:" in capsys.readouterr().err
+    assert sorted(p for p in tmp_path.rglob("*")) == before
+    assert not Path("/tmp/escaped-abs-seed0").exists()
