@@ -6,6 +6,7 @@ import copy
 import logging
 import math
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -51,7 +52,8 @@ def propagate_step(
            ``Cov[z, Δ] = Σ_z C_Δ``; then ``Cov[x, Δ] = Cov[x, z] C_Δ`` — the exact state rows of
            ``Cov[z, Δ]`` when the GP reads the state itself (no inverse of the joint covariance,
            which is singular under a linear controller), PILCO's linear-Gaussian link otherwise;
-        4. ``m_t = m + μ_Δ``, ``S_t = S + Σ_Δ + Cov[x, Δ] + Cov[x, Δ]ᵀ`` (symmetrised).
+        4. ``m_t = m + μ_Δ``, ``S_t = S + Σ_Δ + Cov[x, Δ] + Cov[x, Δ]ᵀ`` (symmetrised, and made
+           positive semi-definite by :func:`psd_guard` if round-off broke it).
     """
     if features is None or features.is_identity:
         m_u, s_u, c_u = controller_moments(mean, cov)
@@ -84,8 +86,48 @@ def propagate_step(
             [c_x_phi[..., :, mod], torch.matmul(c_x_phi[..., :, pol], c_u)], dim=-1
         )  # Cov[x, z]
         c_xd = torch.matmul(c_xz, c_d)
-    new_cov = cov + s_d + c_xd + c_xd.transpose(-1, -2)
-    return mean + m_d, 0.5 * (new_cov + new_cov.transpose(-1, -2))
+    return mean + m_d, psd_guard(cov + s_d + c_xd + c_xd.transpose(-1, -2))
+
+
+#: Negative eigenvalues larger than this fraction of ``max|eig|`` are reported when clipped
+#: (smaller ones are round-off of a singular covariance and are clipped silently).
+PSD_WARN_RTOL = 1e-10
+
+
+def psd_guard(cov: Tensor, name: str = "propagated state covariance") -> Tensor:
+    """Symmetrised ``cov: (..., D, D)``, with negative eigenvalues clipped to 0 where needed.
+
+    ``C = ½ (cov + covᵀ)`` always. Only when ``C`` has no Cholesky factor (singular or, through
+    round-off, indefinite) the eigen-decomposition ``C = V diag(λ) Vᵀ`` is taken and
+    ``C + V diag(max(-λ, 0)) Vᵀ`` returned, the nearest PSD matrix in the Frobenius norm. The
+    correction is treated as a constant for autograd (the gradient of the result is that of
+    ``C``), so the guard is differentiable and cheap: one ``cholesky_ex`` per call when nothing
+    is wrong. A :class:`RuntimeWarning` reports clipped eigenvalues below
+    ``-PSD_WARN_RTOL · max|λ|``. Non-finite input is returned symmetrised (the caller reports it).
+    """
+    sym = 0.5 * (cov + cov.transpose(-1, -2))
+    with torch.no_grad():
+        plain = sym.detach()
+        if not bool(torch.isfinite(plain).all()):
+            return sym
+        _, info = torch.linalg.cholesky_ex(plain)
+        if not bool((info > 0).any()):
+            return sym
+        eig, vec = torch.linalg.eigh(plain)
+        neg = (-eig).clamp_min(0.0)
+        if not bool((neg > 0).any()):
+            return sym
+        correction = torch.matmul(vec * neg[..., None, :], vec.transpose(-1, -2))
+        relative = neg.amax(-1) / eig.abs().amax(-1).clamp_min(torch.finfo(eig.dtype).tiny)
+    worst = float(relative.max())
+    if worst > PSD_WARN_RTOL:
+        warnings.warn(
+            f"{name}: clipped negative eigenvalues (it was not positive semi-definite), "
+            f"the largest {float(neg.max()):.3g} = {worst:.3g} x max|eigenvalue|",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+    return sym + correction
 
 
 @dataclass
@@ -325,6 +367,12 @@ class PILCO:
                 "PILCO.optimize_policy: every restart failed: " + "; ".join(messages)
             )
         self.controller.load_state_dict(best_state)
+        bad = [n for n, p in self.controller.named_parameters() if not bool(p.isfinite().all())]
+        if bad:
+            raise NumericalError(
+                f"PILCO.optimize_policy: the kept restart {best_index} has non-finite controller "
+                f"parameters {bad}; refusing to return a NaN policy ({'; '.join(messages)})"
+            )
         result = PolicyResult(
             expected_cost=best_cost,
             restart_costs=restart_costs,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import math
+import warnings
 
 import pytest
 import torch
@@ -436,3 +437,140 @@ def test_float32_opt_in_matches_float64(make_mgpr):
     v32, g32 = (t.detach() for t in results[torch.float32])
     assert abs(float(v32 - v64)) <= 1e-3 * abs(float(v64))
     assert float((g32 - g64).norm()) <= 3e-2 * float(g64.norm())
+
+
+# ---------------------------------------------------------------------- numerical guards
+def test_psd_guard_is_a_no_op_on_positive_definite_input(random_spd):
+    from safe_pilco.pilco import psd_guard
+
+    gen = torch.Generator().manual_seed(3)
+    S = torch.stack([random_spd(3, gen) for _ in range(4)])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        torch.testing.assert_close(psd_guard(S), S, rtol=0, atol=1e-15)
+
+
+def test_psd_guard_clips_negative_eigenvalues_with_a_warning_and_keeps_the_gradient():
+    from safe_pilco.pilco import psd_guard
+
+    gen = torch.Generator().manual_seed(4)
+    Q, _ = torch.linalg.qr(torch.randn(3, 3, generator=gen, dtype=DT))
+    eig = torch.tensor([-1e-3, 0.5, 2.0], dtype=DT)
+    S = (Q * eig) @ Q.T
+    S = S + torch.tensor([[0, 1e-14, 0], [0, 0, 0], [0, 0, 0]], dtype=DT)  # slightly asymmetric
+    S.requires_grad_(True)
+    with pytest.warns(RuntimeWarning, match=r"clipped negative eigenvalues .*the largest 0\.001"):
+        out = psd_guard(S)
+    torch.testing.assert_close(out, out.T, rtol=0, atol=0)
+    # independent oracle: the nearest PSD matrix keeps the eigenvectors and clips λ to 0
+    expected = (Q * eig.clamp_min(0.0)) @ Q.T
+    torch.testing.assert_close(out.detach(), expected, rtol=0, atol=1e-14)
+    assert float(torch.linalg.eigvalsh(out.detach()).min()) >= -1e-15
+    W = torch.randn(3, 3, generator=gen, dtype=DT)
+    (grad,) = torch.autograd.grad((out * W).sum(), S)
+    torch.testing.assert_close(grad, 0.5 * (W + W.T), rtol=0, atol=1e-15)
+
+
+def test_psd_guard_clips_round_off_of_a_singular_covariance_silently():
+    from safe_pilco.pilco import psd_guard
+
+    v = torch.tensor([[1.0], [1e-3], [2.0]], dtype=DT)
+    S = v @ v.T  # rank 1: the eigenvalue 0 comes out as about ±1e-16
+    S[0, 2] += 1e-16
+    S[2, 0] += 1e-16
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        out = psd_guard(S)
+    assert float(torch.linalg.eigvalsh(out).min()) >= -1e-15 * float(out.abs().max())
+    torch.testing.assert_close(out, 0.5 * (S + S.T), rtol=0, atol=1e-15)
+
+
+def test_propagation_repairs_an_indefinite_step_covariance(make_mgpr, monkeypatch):
+    """Inject round-off-like damage into the model's output covariance: the propagated
+    covariance must come out PSD, with a warning, and the cost must stay a probability."""
+    import safe_pilco.pilco as pilco_module
+
+    real = pilco_module.se_moment_match_factor
+
+    def damaged(mean, cov, terms):
+        m, s, c = real(mean, cov, terms)
+        return m, s - 0.7 * torch.eye(s.shape[-1], dtype=s.dtype), c
+
+    pilco = _pilco(make_mgpr, horizon=3)
+    monkeypatch.setattr(pilco_module, "se_moment_match_factor", damaged)
+    with pytest.warns(RuntimeWarning, match="propagated state covariance: clipped"):
+        _, covs = pilco.propagate()
+        cost = pilco.expected_cost(per_step=True).detach()
+    eig = torch.linalg.eigvalsh(covs.detach())
+    assert float(eig.min()) >= -1e-12 * float(eig.abs().max())
+    assert bool(((cost >= 0) & (cost <= 1)).all())
+
+
+# ------------------------------------------------------------- NaN in the policy search
+class _NaNGradient(torch.autograd.Function):
+    """Identity forward; NaN backward while ``armed`` (injects a NaN gradient)."""
+
+    armed = False
+
+    @staticmethod
+    def forward(ctx, x):  # type: ignore[override]
+        return x.clone()
+
+    @staticmethod
+    def backward(ctx, grad):  # type: ignore[override]
+        return torch.full_like(grad, math.nan) if _NaNGradient.armed else grad
+
+
+@pytest.mark.parametrize("fault", ["objective", "gradient"])
+def test_policy_search_rolls_back_an_injected_nan(fault: str) -> None:
+    """After 3 evaluations the objective (or its gradient) is NaN at every new point: the search
+    must keep the last finite parameters, report the problem and return a finite policy."""
+    pilco = _toy_linear_system()
+    calls = 0
+    seen: list[torch.Tensor] = []
+
+    def objective() -> torch.Tensor:
+        nonlocal calls
+        calls += 1
+        value = pilco.expected_cost().mean()
+        w = pilco.controller.weight
+        if calls > 3 and not any(torch.equal(w.detach(), s) for s in seen[:3]):
+            if fault == "objective":
+                return value * math.nan
+            _NaNGradient.armed = True
+            return value + 0.0 * _NaNGradient.apply(w).sum()
+        _NaNGradient.armed = False
+        seen.append(w.detach().clone())
+        return value
+
+    result = pilco.optimize_policy(maxiter=10, restarts=1, objective=objective)
+    _NaNGradient.armed = False
+    word = "objective" if fault == "objective" else "gradient"
+    assert result.messages and f"the {word} became NaN/inf" in result.messages[0]
+    assert "rolled back" in result.messages[0]
+    assert all(bool(p.isfinite().all()) for p in pilco.controller.parameters())
+    assert math.isfinite(result.expected_cost)
+    # the returned parameters are one of the finite points the search evaluated
+    assert any(torch.equal(pilco.controller.weight.detach(), s) for s in seen)
+
+
+def test_policy_search_that_never_sees_a_finite_objective_raises() -> None:
+    from safe_pilco import NumericalError
+
+    pilco = _toy_linear_system()
+    with pytest.raises(NumericalError, match="every restart failed"):
+        pilco.optimize_policy(
+            maxiter=3, restarts=2, objective=lambda: pilco.expected_cost().mean() * math.nan
+        )
+
+
+def test_policy_search_never_returns_non_finite_parameters() -> None:
+    """A NaN parameter that the objective does not see must not slip through."""
+    from safe_pilco import NumericalError
+
+    pilco = _toy_linear_system()
+    with torch.no_grad():
+        pilco.controller.bias.fill_(math.nan)
+    w = pilco.controller.weight
+    with pytest.raises(NumericalError, match=r"non-finite controller parameters \['bias'\]"):
+        pilco.optimize_policy(maxiter=3, restarts=1, objective=lambda: (w + 2.0).square().sum())
