@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -12,9 +13,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from safe_pilco import loop as loop_module
+from safe_pilco import runs as runs_module
 from safe_pilco.experiments import load_experiment
 from safe_pilco.loop import resume_experiment, run_experiment
-from safe_pilco.runs import load_npz, read_metrics
+from safe_pilco.models import MGPR
+from safe_pilco.pilco import PILCO
+from safe_pilco.runs import CheckpointWarning, load_npz, read_metrics
+
+#: metrics.csv columns that measure time (they differ between identical runs).
+TIMING = ("model_seconds", "policy_seconds", "rollout_seconds")
 
 TINY = [
     "horizon=6",
@@ -26,6 +34,7 @@ TINY = [
     "policy.initial_restarts=1",
     "model.restarts=1",
     "model.maxiter=30",
+    "threads=1",
 ]
 
 
@@ -54,25 +63,149 @@ def check_run_directory(run_dir: Path, episodes: int) -> None:
     assert (run_dir / "checkpoint" / "state.json").is_file()
 
 
-def test_short_loop_writes_a_complete_run_directory(tmp_path: Path) -> None:
-    rows = run_experiment(tiny_config(), tmp_path / "run", progress=lambda _m: None)
-    assert len(rows) == 4
-    check_run_directory(tmp_path / "run", 4)
-
-
-def test_same_seed_same_run(tmp_path: Path) -> None:
-    run_experiment(tiny_config(3), tmp_path / "a", progress=lambda _m: None)
-    run_experiment(tiny_config(3), tmp_path / "b", progress=lambda _m: None)
-    a, b = load_npz(tmp_path / "a" / "data.npz"), load_npz(tmp_path / "b" / "data.npz")
-    for key in a:
-        np.testing.assert_array_equal(a[key], b[key])
-    assert (
-        read_metrics(tmp_path / "a")[-1]["realised_cost"]
-        == read_metrics(tmp_path / "b")[-1]["realised_cost"]
+def assert_same_run(a: Path, b: Path) -> None:
+    """Two run directories hold the same results: metrics (minus timings), every array of
+    data.npz and of each episode file, the decisions and the configuration."""
+    rows_a, rows_b = read_metrics(a), read_metrics(b)
+    assert len(rows_a) == len(rows_b)
+    for ra, rb in zip(rows_a, rows_b, strict=True):
+        assert {k: v for k, v in ra.items() if k not in TIMING} == {
+            k: v for k, v in rb.items() if k not in TIMING
+        }
+    for name in ["data.npz", *sorted(p.name for p in (a / "episodes").iterdir())]:
+        path_a = a / name if name == "data.npz" else a / "episodes" / name
+        path_b = b / name if name == "data.npz" else b / "episodes" / name
+        arr_a, arr_b = load_npz(path_a), load_npz(path_b)
+        assert sorted(arr_a) == sorted(arr_b), name
+        for key in arr_a:
+            np.testing.assert_array_equal(arr_a[key], arr_b[key], err_msg=f"{name}:{key}")
+    assert sorted(p.name for p in (a / "episodes").iterdir()) == sorted(
+        p.name for p in (b / "episodes").iterdir()
     )
+    assert (a / "decisions.jsonl").read_text() == (b / "decisions.jsonl").read_text()
+    assert (a / "config.toml").read_text() == (b / "config.toml").read_text()
 
 
-def test_resume_after_kill_neither_loses_nor_repeats_episodes(tmp_path: Path) -> None:
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An uninterrupted tiny run (seed 0), shared by the tests that compare against it."""
+    out = tmp_path_factory.mktemp("reference") / "run"
+    run_experiment(tiny_config(), out, progress=lambda _m: None)
+    return out
+
+
+def test_short_loop_writes_a_complete_run_directory(reference: Path) -> None:
+    assert len(read_metrics(reference)) == 4
+    check_run_directory(reference, 4)
+    assert (reference / "checkpoint.prev" / "state.json").is_file()
+    state = json.loads((reference / "checkpoint" / "state.json").read_text())
+    previous = json.loads((reference / "checkpoint.prev" / "state.json").read_text())
+    assert (state["iterations_done"], previous["iterations_done"]) == (4, 3)
+
+
+def test_same_seed_same_run(reference: Path, tmp_path: Path) -> None:
+    """Reproducibility: the same configuration and seed give an identical run directory."""
+    run_experiment(tiny_config(), tmp_path / "again", progress=lambda _m: None)
+    assert_same_run(reference, tmp_path / "again")
+
+
+class InjectedFault(RuntimeError):
+    pass
+
+
+def _fail_on_call(monkeypatch: pytest.MonkeyPatch, owner: object, name: str, call: int) -> None:
+    """Replace ``owner.name`` by a wrapper that raises :class:`InjectedFault` on call ``call``."""
+    real = getattr(owner, name)
+    count = 0
+
+    def wrapper(*args, **kwargs):
+        nonlocal count
+        count += 1
+        if count == call:
+            raise InjectedFault(f"injected fault in {name}, call {call}")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(owner, name, wrapper)
+
+
+@pytest.mark.parametrize("stage", ["model_fit", "policy_search", "rollout", "checkpoint_write"])
+def test_fault_at_every_stage_then_resume_equals_an_uninterrupted_run(
+    stage: str, reference: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A crash in the second learned episode (index 3) at each stage of the loop; the resumed
+    run directory must equal the uninterrupted reference."""
+    target = {
+        "model_fit": (MGPR, "fit", 2),  # the second fit: episode 3
+        "policy_search": (PILCO, "optimize_policy", 2),
+        "rollout": (loop_module, "rollout", 4),  # 2 random + 2 learned rollouts
+        # checkpoint files: model.npz, controller.npz after episodes 2 and 3; fail on the last
+        "checkpoint_write": (runs_module, "atomic_write_npz", 4),
+    }[stage]
+    run_dir = tmp_path / "run"
+    with monkeypatch.context() as patch:
+        _fail_on_call(patch, *target)
+        with pytest.raises(InjectedFault):
+            run_experiment(tiny_config(), run_dir, progress=lambda _m: None)
+    done = len(read_metrics(run_dir))
+    assert done == (4 if stage == "checkpoint_write" else 3)
+    rows = resume_experiment(run_dir, progress=lambda _m: None)
+    assert len(rows) == 4
+    assert_same_run(reference, run_dir)
+
+
+def test_corrupted_checkpoint_falls_back_to_the_previous_one_and_the_run_is_unchanged(
+    reference: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    run_dir = tmp_path / "run"
+    with monkeypatch.context() as patch:
+        _fail_on_call(patch, loop_module, "rollout", 4)
+        with pytest.raises(InjectedFault):
+            run_experiment(tiny_config(), run_dir, progress=lambda _m: None)
+    controller = run_dir / "checkpoint" / "controller.npz"
+    controller.write_bytes(controller.read_bytes()[:-7])  # truncated
+    with pytest.warns(CheckpointWarning, match=r"checkpoint/controller\.npz: missing or does not"):
+        rows = resume_experiment(run_dir, progress=lambda _m: None)
+    assert len(rows) == 4
+    assert_same_run(reference, run_dir)
+
+
+def test_killed_between_the_checkpoint_renames_resumes_from_the_previous_generation(
+    reference: Path, tmp_path: Path
+) -> None:
+    """``os._exit`` (no clean-up at all) in a subprocess just before ``checkpoint.new`` becomes
+    ``checkpoint`` after the last episode: only ``checkpoint.prev`` is left to resume from."""
+    run_dir = tmp_path / "run"
+    script = f"""
+import os, sys
+from pathlib import Path
+from safe_pilco.experiments import load_experiment
+from safe_pilco.loop import run_experiment
+real, count = os.replace, 0
+def replace(src, dst):
+    global count
+    if Path(dst).name == "checkpoint":
+        count += 1
+        if count == 4:
+            os._exit(17)
+    real(src, dst)
+os.replace = replace
+run_experiment(load_experiment("mountain-car", {TINY!r}), {str(run_dir)!r}, progress=print)
+"""
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    assert proc.returncode == 17, proc.stderr
+    assert not (run_dir / "checkpoint").exists()
+    assert (run_dir / "checkpoint.new" / "state.json").exists()
+    with pytest.warns(
+        CheckpointWarning, match=r"checkpoint: missing; resuming from .*checkpoint\.prev"
+    ):
+        rows = resume_experiment(run_dir, progress=lambda _m: None)
+    assert len(rows) == 4
+    assert_same_run(reference, run_dir)
+
+
+def test_resume_after_kill_neither_loses_nor_repeats_episodes(
+    reference: Path, tmp_path: Path
+) -> None:
     run_dir = tmp_path / "killed"
     overrides = " ".join(f"--set {o}" for o in TINY)
     cmd = [
@@ -104,11 +237,7 @@ def test_resume_after_kill_neither_loses_nor_repeats_episodes(tmp_path: Path) ->
     assert len(rows) == 4
     check_run_directory(run_dir, 4)
     # The resumed run equals an uninterrupted one with the same configuration.
-    reference = tmp_path / "reference"
-    run_experiment(tiny_config(), reference, progress=lambda _m: None)
-    a, b = load_npz(run_dir / "data.npz"), load_npz(reference / "data.npz")
-    for key in a:
-        np.testing.assert_allclose(a[key], b[key], rtol=0, atol=0)
+    assert_same_run(reference, run_dir)
 
 
 def test_unknown_config_key_is_named() -> None:
