@@ -43,8 +43,11 @@ def make_cov(rng: np.random.Generator, batch: tuple[int, ...], dim: int, kind: s
         C = np.zeros((*batch, dim, dim))
     elif kind == "diagonal":
         C = np.zeros((*batch, dim, dim)) + np.diag(rng.uniform(0.0, 2.0, dim))
-    elif kind == "indefinite":
-        C = A @ np.swapaxes(A, -1, -2) / dim - 3.0 * np.eye(dim)
+    elif kind == "indefinite":  # one eigenvalue in [-1, -0.1], the others in [0.1, 2]
+        Q, _ = np.linalg.qr(A)
+        eig = rng.uniform(0.1, 2.0, (*batch, dim))
+        eig[..., 0] = -rng.uniform(0.1, 1.0, batch)
+        C = (Q * eig[..., None, :]) @ np.swapaxes(Q, -1, -2)
     elif kind == "asymmetric":
         C = A @ np.swapaxes(A, -1, -2) / dim + np.eye(dim)
         C[..., 0, -1] += 1.0 if dim > 1 else 0.0
@@ -104,11 +107,13 @@ def assert_named_error(exc: BaseException, names: tuple[str, ...]) -> None:
 
 def assert_finite(*tensors: torch.Tensor) -> None:
     for t in tensors:
+        t = t.detach()
         assert bool(torch.isfinite(t).all()), f"non-finite result of shape {tuple(t.shape)}: {t}"
 
 
 def assert_psd(cov: torch.Tensor, *, rtol: float = 1e-8, atol: float = 0.0) -> None:
     """Symmetric to round-off and eigenvalues >= -rtol * max|eig| - atol."""
+    cov = cov.detach()
     assert_finite(cov)
     scale = cov.abs().amax(dim=(-2, -1), keepdim=True).clamp_min(1e-300)
     asym = (cov - cov.transpose(-1, -2)).abs() / scale
@@ -122,5 +127,6 @@ def assert_psd(cov: torch.Tensor, *, rtol: float = 1e-8, atol: float = 0.0) -> N
 
 
 def assert_probability(p: torch.Tensor) -> None:
+    p = p.detach()
     assert_finite(p)
     assert bool(((p >= 0.0) & (p <= 1.0)).all()), f"probability outside [0, 1]: {p}"
