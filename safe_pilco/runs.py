@@ -12,7 +12,7 @@ Layout of a run directory::
 
 Every file is written to a temporary name and moved into place with ``os.replace`` (atomic on
 POSIX). A checkpoint generation is written whole into ``checkpoint.new/`` (``state.json`` last,
-listing the SHA-256 of the other files) and then rotated in: ``checkpoint.prev/`` is removed,
+listing the SHA-256 of the other files and of its own content) and then rotated in: ``checkpoint.prev/`` is removed,
 ``checkpoint/`` is renamed to ``checkpoint.prev/`` and ``checkpoint.new/`` to ``checkpoint/``
 (each a single atomic rename). A crash at any point leaves at least one complete generation.
 :meth:`RunDirectory.read_checkpoint` verifies ``checkpoint/`` against its checksums and, when it
@@ -186,7 +186,8 @@ class RunDirectory:
         checksums = {}
         for name, content in arrays.items():
             checksums[f"{name}.npz"] = atomic_write_npz(new / f"{name}.npz", content)
-        state = dict(state, checksums=checksums)
+        state = dict(state, checksums=checksums, format=CHECKPOINT_FORMAT)
+        state["state_sha256"] = _state_digest(state)
         atomic_write_text(new / "state.json", json.dumps(state, indent=1))
         _fsync_dir(new)
         if current.exists():
@@ -226,6 +227,11 @@ class RunDirectory:
         return None
 
 
+#: Version of the checkpoint layout written in ``state.json`` ("format"); 2 adds the
+#: ``state_sha256`` checksum of ``state.json`` itself.
+CHECKPOINT_FORMAT = 2
+
+
 class CheckpointWarning(RuntimeWarning):
     """A checkpoint generation failed verification and an older one is used instead."""
 
@@ -244,6 +250,16 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def _state_digest(state: dict[str, Any]) -> str:
+    """SHA-256 of the canonical JSON of ``state`` (without its own ``state_sha256``)."""
+    canonical = json.dumps(
+        {k: v for k, v in state.items() if k != "state_sha256"},
+        sort_keys=True,
+        separators=(",", ":"),
+    )
+    return hashlib.sha256(canonical.encode()).hexdigest()
+
+
 def _read_generation(folder: Path) -> tuple[dict[str, Any], dict[str, dict[str, np.ndarray]]]:
     """Read and verify one checkpoint generation; :class:`ValueError` names the bad file."""
     state_path = folder / "state.json"
@@ -253,7 +269,14 @@ def _read_generation(folder: Path) -> tuple[dict[str, Any], dict[str, dict[str, 
         state = json.loads(state_path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ValueError(f"{state_path}: corrupted checkpoint state ({exc})") from exc
-    checksums = state.get("checksums") if isinstance(state, dict) else None
+    if not isinstance(state, dict):
+        raise ValueError(f"{state_path}: corrupted checkpoint state (not a JSON object)")
+    # Checkpoints of the first format (no "format" key) carry no checksum of state.json; in
+    # the current one a damaged "format" or "state_sha256" key is itself detected.
+    if "format" in state or "state_sha256" in state:
+        if state.pop("state_sha256", None) != _state_digest(state):
+            raise ValueError(f"{state_path}: does not match its own checksum (corrupted)")
+    checksums = state.get("checksums")
     if not isinstance(checksums, dict) or not all(
         isinstance(k, str) and isinstance(v, str) for k, v in checksums.items()
     ):

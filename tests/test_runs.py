@@ -163,6 +163,7 @@ def test_pickled_objects_are_refused_and_never_executed(tmp_path: Path) -> None:
     state_path = run.checkpoint_dir / "state.json"
     state = json.loads(state_path.read_text())
     state["checksums"]["model.npz"] = runs.sha256(model)
+    state["state_sha256"] = runs._state_digest(state)  # a forger can recompute every checksum
     state_path.write_text(json.dumps(state))
     with pytest.warns(CheckpointWarning, match=r"model\.npz: refused"):
         assert _gen_of(run.read_checkpoint()) == 1
@@ -180,6 +181,7 @@ def test_checksum_table_cannot_name_files_outside_the_checkpoint(tmp_path: Path)
     state_path = run.checkpoint_dir / "state.json"
     state = json.loads(state_path.read_text())
     state["checksums"]["../../outside.npz"] = runs.sha256(outside)
+    state["state_sha256"] = runs._state_digest(state)
     state_path.write_text(json.dumps(state))
     with pytest.raises(ValueError, match="refused file name"):
         run.read_checkpoint()
@@ -199,3 +201,16 @@ def test_single_npy_array_is_not_an_npz(tmp_path: Path) -> None:
         np.save(fh, np.arange(3.0))
     with pytest.raises(ValueError, match=r"x\.npz: not a valid \.npz"):
         load_npz(path)
+
+
+def test_a_checkpoint_of_the_first_format_still_loads(tmp_path: Path) -> None:
+    """Run directories written before state.json had its own checksum stay resumable."""
+    run = RunDirectory(tmp_path)
+    _write_generation(run, 1)
+    path = run.checkpoint_dir / "state.json"
+    state = json.loads(path.read_text())
+    del state["format"], state["state_sha256"]
+    path.write_text(json.dumps(state))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert _gen_of(run.read_checkpoint()) == 1
