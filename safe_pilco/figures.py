@@ -1304,6 +1304,8 @@ def _restored_loop(run: Run) -> Any:
         copy.mkdir()
         shutil.copy2(run.root / "config.toml", copy / "config.toml")
         shutil.copytree(run.root / "checkpoint", copy / "checkpoint")
+        if (run.root / "checkpoint.prev").is_dir():  # the fallback generation
+            shutil.copytree(run.root / "checkpoint.prev", copy / "checkpoint.prev")
         if (run.root / "episodes").is_dir():
             shutil.copytree(run.root / "episodes", copy / "episodes")
         try:

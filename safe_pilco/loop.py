@@ -518,6 +518,7 @@ class LearningLoop:
                 batched=cfg["policy"]["batched"],
             )
             searched = f"{search.evaluations} evaluations"
+            searched += "".join(f"; {m}" for m in search.messages)  # NaN/inf rollbacks
         t2 = time.perf_counter()
         with torch.no_grad():
             means, covs = pilco.propagate()
@@ -583,6 +584,8 @@ class LearningLoop:
         )
         self._save(index, episode, predictions, row)
         risk_text = "" if risk is None else f", predicted risk {extra['predicted_risk']:.3f}"
+        for note in fit.messages:  # restarts of the GP fit that failed or were rolled back
+            self.say(f"episode {index}: GP fit: {note}")
         self.say(
             f"episode {index}: model fit {t1 - t0:.1f} s (n = {X.shape[0]}), policy search "
             f"{t2 - t1:.1f} s ({searched}), predicted cost {predicted:.2f} "

@@ -303,3 +303,30 @@ def test_batched_policy_restarts_run_in_the_loop(tmp_path: Path) -> None:
     assert rows[-1]["kind"] == "learned" and np.isfinite(rows[-1]["predicted_cost"])
     ctrl = load_npz(tmp_path / "run" / "checkpoint" / "controller.npz")
     assert ctrl["centres"].shape == (5, 2)  # a single (unbatched) controller is kept
+
+
+def test_nan_objective_during_the_loop_is_rolled_back_and_reported(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Inject a NaN objective at the third evaluation of the policy search: the run completes
+    with finite controller parameters and the progress output reports the rollback."""
+    real = PILCO._objective_or_none
+    count = 0
+
+    def flaky(self, objective=None):
+        nonlocal count
+        count += 1
+        return None if count == 3 else real(self, objective)
+
+    monkeypatch.setattr(PILCO, "_objective_or_none", flaky)
+    messages: list[str] = []
+    config = load_experiment("mountain-car", [*TINY, "iterations=1"])
+    rows = run_experiment(config, tmp_path / "run", progress=messages.append)
+    assert count > 3 and rows[-1]["kind"] == "learned"
+    assert any(
+        "restart 0: the objective became NaN/inf (rolled back to the last finite parameters)" in m
+        for m in messages
+    ), messages
+    controller = load_npz(tmp_path / "run" / "checkpoint" / "controller.npz")
+    assert all(np.isfinite(v).all() for v in controller.values())
+    assert np.isfinite(float(rows[-1]["predicted_cost"]))
