@@ -550,19 +550,24 @@ def validate(config: dict[str, Any]) -> None:
     _check(isinstance(pol["batched"], bool), "policy.batched", "expected true or false")
     safety = config["safety"]
     _check(isinstance(safety["enabled"], bool), "safety.enabled", "expected true or false")
+    _check(
+        isinstance(safety["constraints"], list),
+        "safety.constraints",
+        f"expected a list of constraint tables, got {safety['constraints']!r}",
+    )
     if safety["enabled"]:
         _check(
             bool(safety["constraints"]),
             "safety.constraints",
             "expected at least one constraint when safety.enabled",
         )
-        for i, spec in enumerate(safety["constraints"]):
-            key = f"safety.constraints[{i}]"
-            _check(
-                isinstance(spec, dict) and spec.get("type") in ("box", "halfspace", "circle"),
-                f"{key}.type",
-                "expected a table with type 'box', 'halfspace' or 'circle'",
-            )
+    for i, spec in enumerate(safety["constraints"]):  # also built (for the risk) when disabled
+        key = f"safety.constraints[{i}]"
+        _check(
+            isinstance(spec, dict) and spec.get("type") in ("box", "halfspace", "circle"),
+            f"{key}.type",
+            "expected a table with type 'box', 'halfspace' or 'circle'",
+        )
     _check(
         _number(safety["threshold"]) and 0 < safety["threshold"] < 1,
         "safety.threshold",

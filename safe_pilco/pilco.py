@@ -367,12 +367,7 @@ class PILCO:
                 "PILCO.optimize_policy: every restart failed: " + "; ".join(messages)
             )
         self.controller.load_state_dict(best_state)
-        bad = [n for n, p in self.controller.named_parameters() if not bool(p.isfinite().all())]
-        if bad:
-            raise NumericalError(
-                f"PILCO.optimize_policy: the kept restart {best_index} has non-finite controller "
-                f"parameters {bad}; refusing to return a NaN policy ({'; '.join(messages)})"
-            )
+        self._check_finite_policy(best_index, messages)
         result = PolicyResult(
             expected_cost=best_cost,
             restart_costs=restart_costs,
@@ -414,6 +409,7 @@ class PILCO:
         if verbose:
             print(f"  batched policy restarts: expected costs {costs}")
         single.load_state_dict(batch.select(best))
+        self._check_finite_policy(best, messages)
         result = PolicyResult(
             expected_cost=costs[best],
             restart_costs=costs,
@@ -424,6 +420,15 @@ class PILCO:
         )
         logger.info("%s", result)
         return result
+
+    def _check_finite_policy(self, index: int, messages: list[str]) -> None:
+        """Never hand back a NaN policy: raise if a kept parameter is not finite."""
+        bad = [n for n, p in self.controller.named_parameters() if not bool(p.isfinite().all())]
+        if bad:
+            raise NumericalError(
+                f"PILCO.optimize_policy: the kept restart {index} has non-finite controller "
+                f"parameters {bad}; refusing to return a NaN policy ({'; '.join(messages)})"
+            )
 
     def _per_restart(self, objective: Callable[[], Tensor] | None = None) -> Tensor | None:
         """The objective averaged over the initial distributions: a scalar, or ``(R,)`` for a
