@@ -92,6 +92,8 @@ def propagate_step(
 #: Negative eigenvalues larger than this fraction of ``max|eig|`` are reported when clipped
 #: (smaller ones are round-off of a singular covariance and are clipped silently).
 PSD_WARN_RTOL = 1e-10
+#: Negative eigenvalues beyond this fraction of ``max|eig|`` are not round-off: NumericalError.
+PSD_CLIP_RTOL = 1e-6
 
 
 def psd_guard(cov: Tensor, name: str = "propagated state covariance") -> Tensor:
@@ -103,7 +105,9 @@ def psd_guard(cov: Tensor, name: str = "propagated state covariance") -> Tensor:
     correction is treated as a constant for autograd (the gradient of the result is that of
     ``C``), so the guard is differentiable and cheap: one ``cholesky_ex`` per call when nothing
     is wrong. A :class:`RuntimeWarning` reports clipped eigenvalues below
-    ``-PSD_WARN_RTOL · max|λ|``. Non-finite input is returned symmetrised (the caller reports it).
+    ``-PSD_WARN_RTOL · max|λ|``; below ``-PSD_CLIP_RTOL · max|λ|`` the matrix is not a round-off
+    victim and :class:`NumericalError` is raised. Non-finite input is returned symmetrised (the
+    caller reports it).
     """
     sym = 0.5 * (cov + cov.transpose(-1, -2))
     with torch.no_grad():
@@ -120,6 +124,11 @@ def psd_guard(cov: Tensor, name: str = "propagated state covariance") -> Tensor:
         correction = torch.matmul(vec * neg[..., None, :], vec.transpose(-1, -2))
         relative = neg.amax(-1) / eig.abs().amax(-1).clamp_min(torch.finfo(eig.dtype).tiny)
     worst = float(relative.max())
+    if worst > PSD_CLIP_RTOL:
+        raise NumericalError(
+            f"{name}: not positive semi-definite beyond round-off (smallest eigenvalue "
+            f"{-float(neg.max()):.3g} = -{worst:.3g} x max|eigenvalue|)"
+        )
     if worst > PSD_WARN_RTOL:
         warnings.warn(
             f"{name}: clipped negative eigenvalues (it was not positive semi-definite), "

@@ -455,11 +455,13 @@ def test_psd_guard_clips_negative_eigenvalues_with_a_warning_and_keeps_the_gradi
 
     gen = torch.Generator().manual_seed(4)
     Q, _ = torch.linalg.qr(torch.randn(3, 3, generator=gen, dtype=DT))
-    eig = torch.tensor([-1e-3, 0.5, 2.0], dtype=DT)
+    eig = torch.tensor([-1e-7, 0.5, 2.0], dtype=DT)
     S = (Q * eig) @ Q.T
     S = S + torch.tensor([[0, 1e-14, 0], [0, 0, 0], [0, 0, 0]], dtype=DT)  # slightly asymmetric
     S.requires_grad_(True)
-    with pytest.warns(RuntimeWarning, match=r"clipped negative eigenvalues .*the largest 0\.001"):
+    with pytest.warns(
+        RuntimeWarning, match=r"clipped negative eigenvalues .*the largest 1e-07 = 5e-08 x"
+    ):
         out = psd_guard(S)
     torch.testing.assert_close(out, out.T, rtol=0, atol=0)
     # independent oracle: the nearest PSD matrix keeps the eigenvectors and clips λ to 0
@@ -469,6 +471,15 @@ def test_psd_guard_clips_negative_eigenvalues_with_a_warning_and_keeps_the_gradi
     W = torch.randn(3, 3, generator=gen, dtype=DT)
     (grad,) = torch.autograd.grad((out * W).sum(), S)
     torch.testing.assert_close(grad, 0.5 * (W + W.T), rtol=0, atol=1e-15)
+
+
+def test_psd_guard_refuses_an_indefinite_matrix_beyond_round_off():
+    from safe_pilco import NumericalError
+    from safe_pilco.pilco import psd_guard
+
+    S = torch.diag(torch.tensor([-1e-3, 0.5, 2.0], dtype=DT))
+    with pytest.raises(NumericalError, match=r"not positive semi-definite beyond round-off"):
+        psd_guard(S)
 
 
 def test_psd_guard_clips_round_off_of_a_singular_covariance_silently():
@@ -485,10 +496,11 @@ def test_psd_guard_clips_round_off_of_a_singular_covariance_silently():
     torch.testing.assert_close(out, 0.5 * (S + S.T), rtol=0, atol=1e-15)
 
 
-def test_propagation_repairs_an_indefinite_step_covariance(make_mgpr, monkeypatch):
-    """Inject round-off-like damage into the model's output covariance: the propagated
-    covariance must come out PSD, with a warning, and the cost must stay a probability."""
+def test_propagation_with_an_indefinite_step_covariance_raises(make_mgpr, monkeypatch):
+    """Inject damage far beyond round-off into the model's output covariance: the propagation
+    must raise NumericalError (which the policy search rolls back), never return it."""
     import safe_pilco.pilco as pilco_module
+    from safe_pilco import NumericalError
 
     real = pilco_module.se_moment_match_factor
 
@@ -498,12 +510,9 @@ def test_propagation_repairs_an_indefinite_step_covariance(make_mgpr, monkeypatc
 
     pilco = _pilco(make_mgpr, horizon=3)
     monkeypatch.setattr(pilco_module, "se_moment_match_factor", damaged)
-    with pytest.warns(RuntimeWarning, match="propagated state covariance: clipped"):
-        _, covs = pilco.propagate()
-        cost = pilco.expected_cost(per_step=True).detach()
-    eig = torch.linalg.eigvalsh(covs.detach())
-    assert float(eig.min()) >= -1e-12 * float(eig.abs().max())
-    assert bool(((cost >= 0) & (cost <= 1)).all())
+    with pytest.raises(NumericalError, match="propagated state covariance: not positive semi"):
+        pilco.propagate()
+    assert pilco._objective_or_none() is None
 
 
 # ------------------------------------------------------------- NaN in the policy search

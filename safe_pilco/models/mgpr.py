@@ -331,7 +331,10 @@ class MGPR(nn.Module):
         cov = as_tensor(cov, "cov", dtype=self._X.dtype, device=self._X.device)
         check_gaussian(mean, cov, E, "mean", "cov")
         mean, cov = torch.broadcast_tensors(mean[..., None], cov)
-        return se_moment_match(mean[..., 0], cov, self.posterior_terms())
+        terms = self.posterior_terms()
+        out = se_moment_match(mean[..., 0], cov, terms)
+        _check_moments(out, terms, mean[..., 0])
+        return out
 
     # ------------------------------------------------------------------------------ learning
     def log_marginal_likelihood(self) -> Tensor:
@@ -501,3 +504,26 @@ class MGPR(nn.Module):
                 stacked = torch.stack([c[k] for c in candidates])  # (R, D, ...)
                 param.copy_(stacked[best, outputs])
         return best
+
+
+def _check_moments(out: tuple[Tensor, Tensor, Tensor], terms: SETerms, mean: Tensor) -> None:
+    """Raise :class:`NumericalError` unless the moment-matched output is finite and every
+    variance lies in ``[0, B_a]`` (to round-off), ``B_a = (Σ_i |β_ai| σ²_a)² + σ²_a`` (a bound on
+    ``E[f_a²]``: the posterior mean is at most ``Σ_i |β_ai| σ²_a`` in size and the latent
+    variance at most ``σ²_a``). Inputs many orders of magnitude of lengthscales away from the
+    data lose every digit to cancellation in float64; this reports it instead of returning it.
+    """
+    cov_f = out[1]
+    sf2 = terms.log_signal_variance.exp()
+    bound = (terms.beta.abs().sum(-1) * sf2) ** 2 + sf2
+    var = cov_f.diagonal(dim1=-2, dim2=-1)
+    finite = all(bool(torch.isfinite(t).all()) for t in out)
+    if finite and bool(((var >= -1e-9 * bound) & (var <= bound * (1 + 1e-9))).all()):
+        return
+    scaled = (terms.inputs[:, None, :] - mean.detach().reshape(-1, 1, mean.shape[-1])).abs()
+    far = float((scaled[..., None, :] * terms.inv_lengthscales).amax()) if scaled.numel() else 0.0
+    raise NumericalError(
+        "MGPR.moment_match: the result is not a valid distribution (NaN/inf or a variance outside "
+        f"[0, {float(bound.max()):.3g}]); the input mean is up to {far:.3g} lengthscales from the "
+        "training inputs, too far for float64 moment matching (normalise the inputs)"
+    )

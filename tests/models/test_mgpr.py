@@ -504,3 +504,29 @@ def test_moment_match_rejects_small_scale_indefinite_cov(make_mgpr):
     cov = torch.diag(torch.tensor([1e-6, 1e-6, -5e-9], dtype=DT))  # eigenvalue ratio -5e-3
     with pytest.raises(ValueError, match=r"cov: .*not positive semi-definite"):
         model.moment_match(torch.zeros(3, dtype=DT), cov)
+
+
+def test_moment_match_far_from_the_data_is_a_numerical_error_not_garbage():
+    """Found by the slow property profile: data at the 1e-7 scale (lengthscales ~5e-7) and an
+    input ~1e9 lengthscales away returned a variance of -3.8e22 (the true one is ~σ² = 1)."""
+    from safe_pilco import NumericalError
+
+    X = torch.tensor(
+        [
+            [1.2573022109339328e-07, -1.321048632913019e-07],
+            [6.40422650443282e-07, 1.049001171530397e-07],
+            [-5.356693731611109e-07, 3.615950549094847e-07],
+        ],
+        dtype=DT,
+    )
+    Y = torch.tensor([[1.240254054884112e-07], [7.729171340046706e-07], [-2.435700433248049e-07]])
+    model = MGPR(X, Y.to(DT))
+    mean = torch.tensor([-535.6693731611109, 361.59505490948476], dtype=DT)
+    cov = torch.tensor(
+        [[116629.89170070356, 33331.33289885346], [33331.33289885346, 310572.6028897599]], dtype=DT
+    )
+    with pytest.raises(NumericalError, match=r"lengthscales from the training inputs"):
+        model.moment_match(mean, cov)
+    # the same geometry scaled back to the data (1e-9 of the distance) is fine
+    _, cov_f, _ = model.moment_match(mean * 1e-9, cov * 1e-18)
+    assert 0.0 <= float(cov_f) <= 1.0 + 1e-9
