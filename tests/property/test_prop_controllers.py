@@ -4,6 +4,7 @@ joint distribution of state and action is a valid Gaussian, bad input is named."
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 from _props import DT, assert_finite, assert_named_error, assert_psd, gaussians
 from hypothesis import given
@@ -27,15 +28,19 @@ def _controller(kind: str, D: int, F: int, squash: str, seed: int, param_scale: 
     return ctrl, (None if kind == "linear_free" else e)
 
 
+@pytest.mark.parametrize("family", ["linear", "rbf"])  # 200 cases for each controller class
 @given(
     case=gaussians(),
-    kind=st.sampled_from(["linear", "linear_free", "rbf"]),
+    saturated=st.booleans(),
     F=st.integers(1, 2),
     squash=st.sampled_from(["sin", "sat"]),
     seed=st.integers(0, 2**16),
     param_scale=st.sampled_from([0.0, 1e-3, 1.0, 30.0]),
 )
-def test_controller_moments_are_a_valid_joint_gaussian(case, kind, F, squash, seed, param_scale):
+def test_controller_moments_are_a_valid_joint_gaussian(
+    family, case, saturated, F, squash, seed, param_scale
+):
+    kind = family if family == "rbf" or saturated else "linear_free"
     D = case.mean.shape[-1]
     ctrl, e = _controller(kind, D, F, squash, seed, param_scale)
     try:
