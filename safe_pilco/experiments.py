@@ -504,9 +504,14 @@ def validate(config: dict[str, Any]) -> None:
     _check(_numbers(cost["target"]), "cost.target", "expected a list of numbers")
     w = cost["weights"]
     _check(
-        _numbers(w) or (isinstance(w, list) and all(_numbers(row) for row in w)),
+        _numbers(w)
+        or (
+            isinstance(w, list)
+            and all(_numbers(row) for row in w)
+            and len({len(row) for row in w}) <= 1
+        ),
         "cost.weights",
-        "expected a list of numbers (diagonal) or a list of rows",
+        "expected a list of numbers (diagonal) or a list of rows of equal length",
     )
     model = config["model"]
     _check(

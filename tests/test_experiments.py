@@ -79,3 +79,12 @@ def test_unknown_experiment_lists_the_builtins() -> None:
     with pytest.raises(ConfigError, match="mountain-car"):
         load_experiment("no-such-experiment")
     assert "linear-cars" in list_experiments()
+
+
+def test_ragged_cost_weights_are_a_config_error_naming_the_key() -> None:
+    """Found by the slow property profile: rows of different lengths reached torch.tensor and
+    raised a ValueError that named no key."""
+    from safe_pilco.experiments import ConfigError
+
+    with pytest.raises(ConfigError, match=r"^cost\.weights: .*rows of equal length"):
+        load_experiment("mountain-car", ["cost.weights=[[0.0], [0.0, 0.0]]"])
