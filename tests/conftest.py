@@ -200,3 +200,30 @@ def single_thread():
         yield
     finally:
         torch.set_num_threads(before)
+
+
+@pytest.fixture
+def obstacle_navigation_gp():
+    """``(env, model, obstacle)``: ``ObstacleNavigation-v0``, an exact GP fitted (one thread) on
+    three seeded random 40-step episodes, and the environment's default obstacle (radius 0.8 m
+    at (2, 2)). Used by the filter and MPC tests."""
+    import gymnasium as gym
+    import numpy as np
+    import safe_pilco_envs  # noqa: F401
+
+    from safe_pilco.constraints import EllipsoidObstacle
+    from safe_pilco.features import StateFeatures
+    from safe_pilco.rollout import random_policy, rollout, training_pairs
+    from safe_pilco.transforms import StateNormalizer
+
+    torch.set_num_threads(1)
+    env = gym.make("SafePilco/ObstacleNavigation-v0")
+    episodes = [
+        rollout(env, random_policy(env.action_space, np.random.default_rng(i)), 40, seed=i)
+        for i in range(3)
+    ]
+    X, Y = training_pairs(episodes, StateNormalizer.identity(4), StateFeatures(4))
+    model = MGPR(X, Y)
+    model.fit(restarts=1, maxiter=50, seed=0)
+    yield env, model, EllipsoidObstacle.circle([2.0, 2.0], 0.8, [0, 1])
+    env.close()

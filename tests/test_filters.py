@@ -5,14 +5,12 @@ from __future__ import annotations
 import math
 from statistics import NormalDist
 
-import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 from scipy.optimize import minimize
 
 from safe_pilco.constraints import BoxConstraint, EllipsoidObstacle, HalfspaceConstraint
-from safe_pilco.features import StateFeatures
 from safe_pilco.filters import (
     STATUSES,
     FilteredPolicy,
@@ -22,7 +20,7 @@ from safe_pilco.filters import (
     num_halfspaces,
 )
 from safe_pilco.models import MGPR
-from safe_pilco.rollout import random_policy, rollout, training_pairs
+from safe_pilco.rollout import random_policy, rollout
 from safe_pilco.transforms import StateNormalizer
 
 DT = 0.2
@@ -253,19 +251,10 @@ def test_boxes_become_faces() -> None:
 
 
 # ---------------------------------------------------------------------- the environment
-def test_random_policy_in_obstacle_navigation_violates_less_when_filtered() -> None:
-    import safe_pilco_envs  # noqa: F401
-
-    torch.set_num_threads(1)
-    env = gym.make("SafePilco/ObstacleNavigation-v0")
-    episodes = [
-        rollout(env, random_policy(env.action_space, np.random.default_rng(i)), 40, seed=i)
-        for i in range(3)
-    ]
-    X, Y = training_pairs(episodes, StateNormalizer.identity(4), StateFeatures(4))
-    model = MGPR(X, Y)
-    model.fit(restarts=1, maxiter=50, seed=0)
-    obstacle = EllipsoidObstacle.circle([2.0, 2.0], 0.8, [0, 1])
+def test_random_policy_in_obstacle_navigation_violates_less_when_filtered(
+    obstacle_navigation_gp,
+) -> None:
+    env, model, obstacle = obstacle_navigation_gp
     box = (env.action_space.low, env.action_space.high)
     filters = {H: SafetyFilter(model, [obstacle], 0.95, box, horizon=H) for H in (1, 5)}
     violations = {"none": 0, 1: 0, 5: 0}

@@ -4,17 +4,13 @@ from __future__ import annotations
 
 from statistics import NormalDist
 
-import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 
-from safe_pilco.constraints import EllipsoidObstacle, HalfspaceConstraint
-from safe_pilco.features import StateFeatures
-from safe_pilco.models import MGPR
+from safe_pilco.constraints import HalfspaceConstraint
 from safe_pilco.mpc import GPMPC
-from safe_pilco.rollout import random_policy, rollout, training_pairs
-from safe_pilco.transforms import StateNormalizer
+from safe_pilco.rollout import rollout
 
 DT = 0.2
 A_DI = np.array([[1.0, DT], [0.0, 1.0]])
@@ -120,19 +116,10 @@ def test_bad_arguments_name_themselves() -> None:
         GPMPC(model, [], **args).plan(np.zeros(3))
 
 
-def test_mpc_reaches_the_goal_around_the_obstacle_without_violation() -> None:
-    import safe_pilco_envs  # noqa: F401
-
-    torch.set_num_threads(1)
-    env = gym.make("SafePilco/ObstacleNavigation-v0")
-    episodes = [
-        rollout(env, random_policy(env.action_space, np.random.default_rng(i)), 40, seed=i)
-        for i in range(3)
-    ]
-    X, Y = training_pairs(episodes, StateNormalizer.identity(4), StateFeatures(4))
-    model = MGPR(X, Y)
-    model.fit(restarts=1, maxiter=50, seed=0)
-    obstacle = EllipsoidObstacle.circle([2.0, 2.0], 0.8, [0, 1])
+def test_mpc_reaches_the_goal_around_the_obstacle_without_violation(
+    obstacle_navigation_gp,
+) -> None:
+    env, model, obstacle = obstacle_navigation_gp
     mpc = GPMPC(
         model,
         [obstacle],
