@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import tomllib
 from pathlib import Path
 
@@ -88,3 +89,33 @@ def test_ragged_cost_weights_are_a_config_error_naming_the_key() -> None:
 
     with pytest.raises(ConfigError, match=r"^cost\.weights: .*rows of equal length"):
         load_experiment("mountain-car", ["cost.weights=[[0.0], [0.0, 0.0]]"])
+
+
+@pytest.mark.parametrize("name", sorted(BUILTIN))
+def test_every_experiment_runs_a_short_version_end_to_end(name: str, tmp_path: Path) -> None:
+    """A short version of each built-in (the full ones are the `slow` end-to-end runs)."""
+    if name == "safe-swimmer":
+        pytest.importorskip("mujoco", reason="the swimmer needs the optional extra [mujoco]")
+    from safe_pilco.loop import run_experiment
+    from safe_pilco.runs import read_metrics
+
+    short = [
+        "horizon=4",
+        "random_rollouts=1",
+        "iterations=1",
+        "controller.num_basis=3",
+        "model.restarts=1",
+        "model.maxiter=5",
+        "policy.maxiter=2",
+        "policy.initial_restarts=1",
+        "threads=1",
+    ]
+    config = load_experiment(name, short)
+    rows = run_experiment(config, tmp_path / "run", progress=lambda _m: None)
+    assert len(rows) == 2 and rows[0]["kind"] == "random"
+    metrics = read_metrics(tmp_path / "run")
+    assert len(metrics) == 2
+    assert rows[1]["kind"] in ("learned", "rejected")
+    if rows[1]["kind"] == "learned":
+        assert 1 <= int(metrics[1]["steps"]) <= 4
+        assert math.isfinite(float(metrics[1]["realised_cost"]))
