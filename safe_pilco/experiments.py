@@ -514,40 +514,27 @@ def validate(config: dict[str, Any]) -> None:
         "expected a list of numbers (diagonal) or a list of rows of equal length",
     )
     model = config["model"]
-    _check(
-        _is_int(model["restarts"]) and model["restarts"] >= 1,
-        "model.restarts",
-        "expected an integer >= 1",
-    )
-    _check(
-        _is_int(model["maxiter"]) and model["maxiter"] >= 1,
-        "model.maxiter",
-        "expected an integer >= 1",
-    )
+    for key, low, note in (
+        ("restarts", 1, ""),
+        ("maxiter", 1, ""),
+        ("max_data", 0, " (0: no limit)"),
+        ("inducing", 1, ""),
+        ("sparse_above", 0, ""),
+    ):
+        _check(
+            _is_int(model[key]) and model[key] >= low,
+            f"model.{key}",
+            f"expected an integer >= {low}{note}",
+        )
     _check(
         _number(model["noise_floor"]) and model["noise_floor"] >= 0,
         "model.noise_floor",
         "expected a number >= 0",
     )
     _check(
-        _is_int(model["max_data"]) and model["max_data"] >= 0,
-        "model.max_data",
-        "expected an integer >= 0 (0: no limit)",
-    )
-    _check(
         model["type"] in ("auto", "exact", "sparse"),
         "model.type",
         f"expected 'auto', 'exact' or 'sparse', got {model['type']!r}",
-    )
-    _check(
-        _is_int(model["inducing"]) and model["inducing"] >= 1,
-        "model.inducing",
-        "expected an integer >= 1",
-    )
-    _check(
-        _is_int(model["sparse_above"]) and model["sparse_above"] >= 0,
-        "model.sparse_above",
-        "expected an integer >= 0",
     )
     pol = config["policy"]
     for key in ("maxiter", "restarts", "initial_restarts"):

@@ -13,7 +13,6 @@ from __future__ import annotations
 import os
 
 import pytest
-import torch
 from hypothesis import HealthCheck, settings
 
 #: Examples per test in the default profile (each public entry point gets at least this many).
@@ -47,11 +46,7 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 
 
 @pytest.fixture(autouse=True)
-def _one_thread():
-    """Property cases are tiny: one intra-op thread is faster and the result does not change."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
+def _one_thread(single_thread):
+    """Property cases are tiny: one intra-op thread is faster and the result does not change
+    (the suite's ``single_thread`` fixture, applied to every property test)."""
+    yield
