@@ -375,18 +375,7 @@ class PILCO:
             raise NumericalError(
                 "PILCO.optimize_policy: every restart failed: " + "; ".join(messages)
             )
-        self.controller.load_state_dict(best_state)
-        self._check_finite_policy(best_index, messages)
-        result = PolicyResult(
-            expected_cost=best_cost,
-            restart_costs=restart_costs,
-            best_restart=best_index,
-            evaluations=evaluations,
-            seconds=time.perf_counter() - start,
-            messages=messages,
-        )
-        logger.info("%s", result)
-        return result
+        return self._keep(best_state, best_index, restart_costs, evaluations, start, messages)
 
     def _optimize_batched(
         self,
@@ -417,13 +406,25 @@ class PILCO:
             )
         if verbose:
             print(f"  batched policy restarts: expected costs {costs}")
-        single.load_state_dict(batch.select(best))
+        return self._keep(batch.select(best), best, costs, count, start, messages)
+
+    def _keep(
+        self,
+        state: dict[str, Tensor],
+        best: int,
+        costs: list[float],
+        evaluations: int,
+        start: float,
+        messages: list[str],
+    ) -> PolicyResult:
+        """Load the kept restart's parameters (checked finite) and report the search."""
+        self.controller.load_state_dict(state)
         self._check_finite_policy(best, messages)
         result = PolicyResult(
             expected_cost=costs[best],
             restart_costs=costs,
             best_restart=best,
-            evaluations=count,
+            evaluations=evaluations,
             seconds=time.perf_counter() - start,
             messages=messages,
         )
