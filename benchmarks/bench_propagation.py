@@ -3,11 +3,13 @@
 Configuration (issue 2): state dim 4, action dim 1, RBF controller with 50 basis functions,
 T = 40, float64, 2 threads, n training transitions of a smooth synthetic dynamics model.
 Each (n, kernel) runs in a fresh subprocess so that its peak resident memory (``ru_maxrss``) is
-its own. ``torch`` is the pure-torch moment-matching path, ``fused`` the C++ kernel
+its own. ``torch`` is the pure-torch moment-matching path, ``kernel`` the C++ kernel of the
+``(n, n)`` pass inside the composed torch step, ``fused`` (the default) the whole rollout as one
+C++ operation (``safe_pilco/moments/_se_moments.cpp``) around that kernel
 (``safe_pilco/moments/_fused.cpp``, built on first use); the TF/GPflow reference times are the
 ones measured on this kind of machine (issue 2).
 
-    python benchmarks/bench_propagation.py [--sizes 100 300 1000] [--paths torch fused]
+    python benchmarks/bench_propagation.py [--sizes 100 300 1000] [--paths torch kernel fused]
         [--models exact sparse-300] [--horizons 20 40 80] [--repeats 5] [--threads 2]
         [--out FILE]
 
@@ -38,14 +40,18 @@ def measure(
 ) -> dict[str, float | int | str]:
     import torch
 
+    import safe_pilco.moments.fused_step as fused_step
     import safe_pilco.moments.se as se
     from safe_pilco import MGPR, PILCO, RBFController, SaturatingCost
     from safe_pilco.models import SparseMGPR
     from safe_pilco.moments.fused import fused_available
 
     torch.set_num_threads(threads)
-    se.USE_FUSED = path == "fused"
-    if path == "fused" and not fused_available():
+    # torch: no C++ at all; kernel: only the (n, n) pass in C++ (the default of sessions 1-2);
+    # fused: the whole rollout as one C++ operation with a hand-derived backward.
+    se.USE_FUSED = path in ("kernel", "fused")
+    se.USE_FUSED_MOMENTS = fused_step.USE_FUSED_STEP = path == "fused"
+    if path != "torch" and not fused_available():
         raise SystemExit("the fused kernel is not available on this machine")
     gen = torch.Generator().manual_seed(0)
     D, F = 4, 1
@@ -107,9 +113,9 @@ def main() -> None:
     parser.add_argument(
         "--paths",
         nargs="+",
-        default=["torch", "fused"],
-        choices=["torch", "fused"],
-        help="moment-matching kernels to time (default: both)",
+        default=["torch", "kernel", "fused"],
+        choices=["torch", "kernel", "fused"],
+        help="implementations to time (default: all three)",
     )
     parser.add_argument(
         "--models",

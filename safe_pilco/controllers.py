@@ -151,6 +151,9 @@ class Controller(nn.Module, abc.ABC):
             m_g, s_g, dgain = squash_moments(m_u, s_u, self.max_action.to(m_u), kind)
             return m_g, s_g, factor * dgain[..., None, :]
 
+        spec = getattr(pre, "se_step_spec", None)
+        if spec is not None:  # an SE-ARD network: the fused PILCO step can take it
+            matched.se_step_spec = lambda mean: (spec(mean)[0], self.max_action.to(mean), kind)  # type: ignore[attr-defined]
         return matched
 
     def moment_match(self, mean: Tensor, cov: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -319,4 +322,13 @@ class RBFController(Controller):
                 aligned[key] = self._terms_for(terms, mean)
             return se_moment_match_factor(mean, cov, aligned[key])
 
+        def step_spec(mean: Tensor) -> tuple[SETerms, Tensor | None, str | None]:
+            key = mean.dim()
+            if key not in aligned:
+                aligned[key] = self._terms_for(terms, mean)
+            return aligned[key], None, None
+
+        #: What :func:`~safe_pilco.moments.fused_step.fused_propagate_step` needs: the network as
+        #: a GP mean aligned to the input batch, the saturation amplitude and kind.
+        rbf.se_step_spec = step_spec  # type: ignore[attr-defined]
         return rbf

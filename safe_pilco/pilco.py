@@ -19,6 +19,7 @@ from .costs import Cost
 from .errors import NumericalError
 from .features import StateFeatures, select
 from .models.mgpr import MGPR, FitResult
+from .moments.fused_step import fused_propagate_step, fused_rollout
 from .moments.se import SETerms, se_moment_match_factor
 
 logger = logging.getLogger(__name__)
@@ -56,6 +57,13 @@ def propagate_step(
            positive semi-definite by :func:`psd_guard` if round-off broke it).
     """
     if features is None or features.is_identity:
+        spec = getattr(controller_moments, "se_step_spec", None)
+        if spec is not None:  # RBF network + SE GP: one fused operation where it applies
+            ctrl_terms, amplitude, kind = spec(mean)
+            fused = fused_propagate_step(mean, cov, ctrl_terms, amplitude, kind, model_terms)
+            if fused is not None:
+                m_next, s_next, bad = fused
+                return m_next, psd_guard(s_next) if bool(bad.any()) else s_next
         m_u, s_u, c_u = controller_moments(mean, cov)
         c_xu = torch.matmul(cov, c_u)
         joint_mean = torch.cat([mean, m_u], dim=-1)
@@ -265,6 +273,9 @@ class PILCO:
         if R is not None:  # a batch of controllers: every one from every initial distribution
             mean = mean.expand(R, *mean.shape)
             cov = cov.expand(R, *cov.shape)
+        fast = self._fused_rollout(mean, cov, controller_moments, model_terms, steps)
+        if fast is not None:
+            return fast
         means, covs = [mean], [cov]
         for t in range(steps):
             try:
@@ -276,6 +287,39 @@ class PILCO:
             means.append(mean)
             covs.append(cov)
         means_t, covs_t = torch.stack(means, dim=-2), torch.stack(covs, dim=-3)
+        if not (bool(torch.isfinite(means_t).all()) and bool(torch.isfinite(covs_t).all())):
+            raise NumericalError(
+                "PILCO.propagate: the predicted state distribution became NaN/inf "
+                f"(first bad step {_first_bad_step(means_t, covs_t)})"
+            )
+        return means_t, covs_t
+
+    def _fused_rollout(
+        self,
+        mean: Tensor,
+        cov: Tensor,
+        controller_moments: MomentFn,
+        model_terms: SETerms,
+        steps: int,
+    ) -> tuple[Tensor, Tensor] | None:
+        """:meth:`propagate` as one fused operation
+        (:func:`~safe_pilco.moments.fused_step.fused_rollout`) where it applies: no state
+        features, an RBF controller, an SE GP, CPU float32/float64 and the kernel built. ``None``
+        otherwise, and also when a step's covariance needed :func:`psd_guard` (the per-step
+        path then redoes the propagation and applies it)."""
+        spec = getattr(controller_moments, "se_step_spec", None)
+        if spec is None or not self.features.is_identity:
+            return None
+        ctrl_terms, amplitude, kind = spec(mean)
+        try:
+            out = fused_rollout(mean, cov, ctrl_terms, amplitude, kind, model_terms, steps)
+        except torch.linalg.LinAlgError as exc:
+            raise NumericalError(f"PILCO.propagate: {exc}") from exc
+        if out is None:
+            return None
+        means_t, covs_t, bad = out
+        if bool(bad.any()):
+            return None
         if not (bool(torch.isfinite(means_t).all()) and bool(torch.isfinite(covs_t).all())):
             raise NumericalError(
                 "PILCO.propagate: the predicted state distribution became NaN/inf "

@@ -456,8 +456,12 @@ exp_bilinear_forward(const at::Tensor& U_in, const at::Tensor& V_in, const at::T
   return {y, or_empty(jac_u), jac_v, or_empty(col_sum), or_empty(jac_ba), or_empty(qtb)};
 }
 
+// From _se_moments.cpp: the bindings of its operations.
+void register_se_moments(pybind11::module& m);
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.doc() = "Fused CPU forward pass of safe_pilco.moments.se._ExpBilinearSum";
+  m.doc() = "Fused CPU kernels of safe_pilco.moments.se (exp-bilinear pass, SE moment matching)";
+  register_se_moments(m);
   m.def("exp_bilinear_forward", &exp_bilinear_forward, "Fused exp-bilinear forward", py::arg("U"),
         py::arg("V"), py::arg("s"), py::arg("beta_a"), py::arg("beta_b"), py::arg("M"),
         py::arg("need_u"), py::arg("need_v"), py::arg("need_ba"), py::arg("need_bb"),

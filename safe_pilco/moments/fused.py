@@ -43,6 +43,8 @@ ENV_DISABLE = "SAFE_PILCO_NO_FUSED"
 ENV_BUILD_DIR = "SAFE_PILCO_BUILD_DIR"
 
 _SOURCE = Path(__file__).with_name("_fused.cpp")
+#: All sources of the extension (``_fused.cpp`` holds the Python bindings).
+_SOURCES = (_SOURCE, Path(__file__).with_name("_se_moments.cpp"))
 _log = logging.getLogger(__name__)
 _lock = threading.Lock()
 _loaded = False
@@ -96,7 +98,7 @@ def _extension_name(flags: list[str]) -> str:
     key = " ".join(
         [*flags, torch.__version__, sys.version, str(_SOURCE.resolve()), sys.prefix]
     ).encode()
-    digest = hashlib.sha256(_SOURCE.read_bytes() + key).hexdigest()[:10]
+    digest = hashlib.sha256(b"".join(p.read_bytes() for p in _SOURCES) + key).hexdigest()[:10]
     flavour = "avx2" if "-mavx2" in flags else "base"
     return f"safe_pilco_fused_{flavour}_{digest}"
 
@@ -199,7 +201,7 @@ def _build() -> ModuleType:
     with _ninja_on_path():
         return cpp_extension.load(
             name=name,
-            sources=[str(_SOURCE)],
+            sources=[str(p) for p in _SOURCES],
             extra_cflags=flags,
             extra_ldflags=_openmp_flags(),
             build_directory=str(build_dir),

@@ -30,6 +30,7 @@ Implementation notes (see ``shared/reference/performance.md`` for the measuremen
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 import torch
@@ -37,9 +38,17 @@ from torch import Tensor
 
 from . import fused as _fused
 
-#: Use the fused C++ CPU kernel (:mod:`safe_pilco.moments.fused`) for :func:`exp_bilinear_sum` on
-#: CPU tensors where it can be built; ``False`` forces the pure-torch path (the reference).
+#: Use the fused C++ CPU operations (:mod:`safe_pilco.moments.fused`) on CPU tensors where they can
+#: be built: the ``(n, n)`` pass of :func:`exp_bilinear_sum`, the whole of
+#: :func:`se_moment_match_factor` (:data:`USE_FUSED_MOMENTS`) and the whole PILCO step and rollout
+#: (:data:`safe_pilco.moments.fused_step.USE_FUSED_STEP`). ``False`` forces the pure-torch path
+#: everywhere (the reference).
 USE_FUSED = True
+
+#: Use the fused C++ CPU operation for the whole of :func:`se_moment_match_factor` (forward and
+#: hand-derived backward, :class:`_SEMoments`) where it applies; ``False`` keeps the composed
+#: torch path (whose ``(n, n)`` pass still follows :data:`USE_FUSED`).
+USE_FUSED_MOMENTS = True
 
 #: Upper bound on the bytes of one ``(..., P, rows, n)`` block of ``Q`` in :class:`_ExpBilinearSum`.
 BLOCK_BYTES = 8 * 2**20
@@ -374,6 +383,10 @@ def se_moment_match_factor(
            only needs the gradient of ``U`` and of ``s`` (column sums), not of ``V``.
         3. ``Cov[f_a, f_b] = y_ab (+ σ²_a if a = b and latent) - μ_a μ_b``, mirrored to ``(D, D)``.
     """
+    if USE_FUSED and USE_FUSED_MOMENTS:
+        fused_out = _fused_se_moments(mean, cov, terms)
+        if fused_out is not None:
+            return fused_out
     X = terms.inputs
     inv_ell = terms.inv_lengthscales
     c = terms.pairs
@@ -419,6 +432,133 @@ def se_moment_match_factor(
     cov_pairs = second + c.sf2_diag
     cov_f = cov_pairs[..., c.to_matrix] - mean_f[..., :, None] * mean_f[..., None, :]
     return mean_f, cov_f, factor
+
+
+class _SEMoments(torch.autograd.Function):
+    """:func:`se_moment_match_factor` as one node: the fused C++ forward and its hand-derived
+    backward (``_se_moments.cpp``). Inputs flattened: ``mean: (L, E)``, ``cov: (L, E, E)``,
+    ``X: (Lt, n, E)``, ``inv_ell: (Lt, D, E)``, ``log_sf2: (Lt, D)``, ``beta: (Lt, D, n)`` with
+    ``Lt in {1, L}``, ``inv_k: (D, n, n)`` constant or ``None``.
+
+    Backward, in the notation of :func:`se_moment_match_factor` (``ν̃_ai = ν_i ∘ ℓ_a⁻¹``,
+    ``t_ai = B_a⁻¹ ν̃_ai``, ``a_i = Λ_a⁻¹ ν_i``, ``b_j = Λ_b⁻¹ ν_j``, ``w = Λ_b⁻¹ (m - x_ref)``,
+    ``U_i = [T a_i, ρ_i]``, ``V_j = [Λ_b⁻¹ (x_j - x_ref), 1]``, ``s_j``, ``G = (β_a β_bᵀ - M) ∘ Q``):
+
+    * ``ḡ_y = Ḡ_ab + Ḡ_ba`` (``Ḡ_aa`` on the diagonal), ``μ̄_a += -Σ_b (Ḡ_ab + Ḡ_ba) μ_b``;
+    * from the ``(n, n)`` pass: ``Ū_i = ḡ_y (G V)_i``, ``s̄_j = ḡ_y (Gᵀ1)_j``,
+      ``V̄_j = ḡ_y (Gᵀ U)_j``, ``β̄_a = ḡ_y Q β_b``, ``β̄_b = ḡ_y Qᵀ β_a``;
+    * ``ρ_i = log σ²_a - ½ ν_iᵀΛ_a⁻¹ν_i + (½ a_i - w)ᵀ T a_i - ½ log|R|`` and
+      ``s_j = log σ²_b - ½ ν_jᵀΛ_b⁻¹ν_j + ½ b_jᵀ T b_j`` give ``ā_i, b̄_j, w̄, T̄`` and the
+      lengthscale and ``ν`` terms; ``T = P⁻¹ (I - R̃⁻¹) P⁻¹`` and ``R̃ = P S P + I`` give ``S̄`` and
+      ``P̄`` (through ``Ā = -A⁻¹ sym(Ā⁻¹) A⁻¹ + (log|A|)‾ A⁻¹``);
+    * step 1: ``v̄_a = F̄_a ∘ ℓ_a⁻¹``, ``(βq)‾_ai = μ̄_a + v̄_a · t_ai``, ``(log q)‾ = (βq)‾ β q``,
+      ``t̄_ai = β_ai q_ai v̄_a``, then ``ν̃̄ = B⁻¹ t̄ - (log q)‾ t``,
+      ``(B⁻¹)‾ = Σ_i t̄ ν̃ᵀ - ½ (log q)‾ ν̃ ν̃ᵀ``, ``(log|B|)‾ = -½ Σ (log q)‾``;
+    * ``ν = X - m``: ``X̄ += ν̄``, ``m̄ -= Σ_i ν̄_i``.
+
+    Tested against autograd through the composed torch path (values and gradients, float64) and
+    by ``gradcheck`` (``tests/moments/test_se.py``).
+    """
+
+    @staticmethod
+    def forward(ctx, mean, cov, X, inv_ell, log_sf2, beta, inv_k):  # type: ignore[override]
+        module = _fused.load_fused()
+        assert module is not None
+        need = ctx.needs_input_grad
+        need_grad = any(need[:6])
+        need_terms = any(need[2:6])
+        empty = mean.new_empty(0)
+        try:
+            out = module.se_moments_forward(
+                mean,
+                cov,
+                X,
+                inv_ell,
+                log_sf2,
+                beta,
+                empty if inv_k is None else inv_k,
+                need_grad,
+                need_terms,
+            )
+        except RuntimeError as exc:
+            if "cholesky failed" in str(exc):
+                raise torch.linalg.LinAlgError(str(exc)) from None
+            raise
+        mean_f, cov_f, factor = out[:3]
+        if need_grad:
+            ctx.save_for_backward(mean, cov, X, inv_ell, log_sf2, beta, mean_f, *out[3:])
+        ctx.latent = inv_k is not None
+        ctx.need_terms = need_terms
+        return mean_f, cov_f, factor
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g_mean_f, g_cov_f, g_factor):  # type: ignore[override]
+        saved = ctx.saved_tensors
+        mean = saved[0]
+        L, E = mean.shape
+        D = saved[3].shape[-2]
+        zero = mean.new_zeros(())
+        grads = _fused.load_fused().se_moments_backward(  # type: ignore[union-attr]
+            *saved[:6],
+            ctx.latent,
+            *saved[6:],
+            zero.expand(L, D) if g_mean_f is None else g_mean_f,
+            zero.expand(L, D, D) if g_cov_f is None else g_cov_f,
+            zero.expand(L, E, D) if g_factor is None else g_factor,
+            ctx.need_terms,
+        )
+        need = ctx.needs_input_grad
+        return (*(g if need[i] else None for i, g in enumerate(grads)), None)
+
+
+def _fused_se_moments(
+    mean: Tensor, cov: Tensor, terms: SETerms
+) -> tuple[Tensor, Tensor, Tensor] | None:
+    """:func:`se_moment_match_factor` by :class:`_SEMoments`, or ``None`` where it does not apply
+    (not CPU float32/float64, a differentiable or batched ``inv_k``, no kernel)."""
+    X, inv_ell, log_sf2, beta, inv_k = (
+        terms.inputs,
+        terms.inv_lengthscales,
+        terms.log_signal_variance,
+        terms.beta,
+        terms.inv_k,
+    )
+    if not _fused.supports(mean, cov, X, inv_ell, log_sf2, beta, inv_k):
+        return None
+    if inv_k is not None and (inv_k.requires_grad or inv_k.dim() != 3):
+        return None
+    if not _fused.fused_available():
+        return None
+    E, D, n = mean.shape[-1], inv_ell.shape[-2], X.shape[-2]
+    term_lead = torch.broadcast_shapes(
+        X.shape[:-2], inv_ell.shape[:-2], log_sf2.shape[:-1], beta.shape[:-2]
+    )
+    lead = torch.broadcast_shapes(mean.shape[:-1], cov.shape[:-2], term_lead)
+    L = math.prod(lead)
+    m2 = mean.expand(*lead, E).reshape(L, E)
+    c2 = cov.expand(*lead, E, E).reshape(L, E, E)
+    if len(term_lead) == 0 or math.prod(term_lead) == 1:
+        shared = (
+            X.reshape(1, n, E),
+            inv_ell.reshape(1, D, E),
+            log_sf2.reshape(1, D),
+            beta.reshape(1, D, n),
+        )
+    else:  # one GP per input (a batch of controllers)
+        shared = (
+            X.expand(*lead, n, E).reshape(L, n, E),
+            inv_ell.expand(*lead, D, E).reshape(L, D, E),
+            log_sf2.expand(*lead, D).reshape(L, D),
+            beta.expand(*lead, D, n).reshape(L, D, n),
+        )
+    args = [t if t.is_contiguous() else t.contiguous() for t in (m2, c2, *shared)]
+    mean_f, cov_f, factor = _SEMoments.apply(*args, inv_k if inv_k is None else inv_k.detach())
+    return (
+        mean_f.reshape(*lead, D),
+        cov_f.reshape(*lead, D, D),
+        factor.reshape(*lead, E, D),
+    )
 
 
 def se_ard_kernel(

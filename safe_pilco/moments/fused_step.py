@@ -1,0 +1,338 @@
+"""One PILCO propagation step as a single fused CPU operation (optional fast path).
+
+:func:`fused_propagate_step` computes what :func:`safe_pilco.pilco.propagate_step` computes for a
+state without features, an RBF-network (SE-ARD) controller with ``sin``/``sat`` saturation or
+none, and an SE-ARD GP dynamics model — controller moment matching, squashing, the joint
+state-action Gaussian, the GP moment matching and the state update — in one C++ forward pass
+(``_se_moments.cpp``: ``pilco_step_forward``) with a hand-derived backward pass
+(``pilco_step_backward``). At ``n <= 300`` training points a composed torch step is mostly
+per-operation overhead (~500 operations forward and as many backward); this is one autograd node.
+
+The composed path stays the reference (tests compare values and gradients) and the fallback:
+:func:`fused_propagate_step` returns ``None`` wherever the fused operation does not apply (not
+CPU float32/float64, the kernel cannot be built, :data:`USE_FUSED_STEP` or
+:data:`safe_pilco.moments.se.USE_FUSED` is ``False``, a differentiable or batched ``inv_k``, a
+batched GP).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from . import fused as _fused
+from . import se as _se
+from .se import SETerms
+
+#: Use the fused step and rollout where they apply (and :data:`safe_pilco.moments.se.USE_FUSED` is
+#: set); ``False`` forces the composed path.
+USE_FUSED_STEP = True
+
+_SQUASH_CODES = {None: 0, "sin": 1, "sat": 2}
+
+
+class _PilcoStep(torch.autograd.Function):
+    """``(m, S) -> (m', S')`` of one step; inputs flattened (see :func:`fused_propagate_step`).
+
+    Backward (steps of ``_se_moments.cpp`` in reverse): ``S' = sym(S + S_Δ + C + Cᵀ)`` with
+    ``C = Z[:D, :] C_Δ`` gives ``S̄_Δ = sym(S̄')``, ``C̄_Δ = Z[:D, :]ᵀ 2 sym(S̄')`` and
+    ``Z̄[:D, :] += 2 sym(S̄') C_Δᵀ``; the model's moment-matching backward gives ``z̄, Z̄``;
+    ``Z = [[S, S C_u], [·, S_u]]`` splits into ``S̄``, ``(S C_u)‾`` and ``S̄_u``;
+    ``C_u = C̃ diag(g)`` with ``g = E[squash'(ũ)]``; the squashing backward gives ``ū, Ū`` of the
+    pre-squash action; the controller's moment-matching backward gives ``m̄, S̄`` and the
+    controller's parameter gradients.
+    """
+
+    @staticmethod
+    def forward(  # type: ignore[override]
+        ctx, mean, cov, cX, cil, clsf, cbeta, amp, gX, gil, glsf, gbeta, inv_k, squash_code
+    ):
+        module = _fused.load_fused()
+        assert module is not None
+        need = ctx.needs_input_grad
+        need_ctrl = any(need[2:6])
+        need_model = any(need[7:11])
+        need_grad = any(need[:2]) or need_ctrl or need_model
+        try:
+            out = module.pilco_step_forward(
+                mean,
+                cov,
+                cX,
+                cil,
+                clsf,
+                cbeta,
+                amp,
+                squash_code,
+                gX,
+                gil,
+                glsf,
+                gbeta,
+                mean.new_empty(0) if inv_k is None else inv_k,
+                need_grad,
+                need_ctrl,
+                need_model,
+            )
+        except RuntimeError as exc:
+            if "cholesky failed" in str(exc):
+                raise torch.linalg.LinAlgError(str(exc)) from None
+            raise
+        m_next, s_next, bad = out[:3]
+        if need_grad:
+            ctx.save_for_backward(
+                mean, cov, cX, cil, clsf, cbeta, amp, gX, gil, glsf, gbeta, *out[3:]
+            )
+        ctx.squash_code, ctx.latent = squash_code, inv_k is not None
+        ctx.need_ctrl, ctx.need_model = need_ctrl, need_model
+        ctx.mark_non_differentiable(bad)
+        return m_next, s_next, bad
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g_mean, g_cov, _g_bad):  # type: ignore[override]
+        saved = ctx.saved_tensors
+        mean, cov, cX, cil, clsf, cbeta, amp, gX, gil, glsf, gbeta = saved[:11]
+        if g_mean is None:
+            g_mean = torch.zeros_like(mean)
+        if g_cov is None:
+            g_cov = torch.zeros_like(cov)
+        grads = _fused.load_fused().pilco_step_backward(  # type: ignore[union-attr]
+            mean,
+            cov,
+            cX,
+            cil,
+            clsf,
+            cbeta,
+            amp,
+            ctx.squash_code,
+            gX,
+            gil,
+            glsf,
+            gbeta,
+            ctx.latent,
+            list(saved[11:]),
+            g_mean,
+            g_cov,
+            ctx.need_ctrl,
+            ctx.need_model,
+        )
+        need = ctx.needs_input_grad
+        g = [gr if need[i] else None for i, gr in enumerate(grads[:6])]
+        g_model = [gr if need[7 + i] else None for i, gr in enumerate(grads[6:])]
+        return (*g, None, *g_model, None, None)
+
+
+def _flatten(
+    mean: Tensor,
+    cov: Tensor,
+    controller_terms: SETerms,
+    amplitude: Tensor | None,
+    squash: str | None,
+    model_terms: SETerms,
+) -> tuple[tuple[int, ...], list[Tensor | None]] | None:
+    """The operation's arguments (batch flattened to ``L``) and the batch shape, or ``None``."""
+    if not (USE_FUSED_STEP and _se.USE_FUSED) or squash not in _SQUASH_CODES:
+        return None
+    c, g = controller_terms, model_terms
+    if c.inv_k is not None or (
+        g.inv_k is not None and (g.inv_k.requires_grad or g.inv_k.dim() != 3)
+    ):
+        return None
+    model_tensors = (g.inputs, g.inv_lengthscales, g.log_signal_variance, g.beta)
+    if any(t.dim() != d for t, d in zip(model_tensors, (2, 2, 1, 2), strict=True)):
+        return None  # a batch of models
+    ctrl_tensors = (c.inputs, c.inv_lengthscales, c.log_signal_variance, c.beta)
+    if not _fused.supports(mean, cov, *ctrl_tensors, *model_tensors, g.inv_k, amplitude):
+        return None
+    D, F = mean.shape[-1], c.inv_lengthscales.shape[-2]
+    N = c.inputs.shape[-2]
+    if g.inputs.shape[-1] != D + F or c.inputs.shape[-1] != D or not _fused.fused_available():
+        return None
+    term_lead = torch.broadcast_shapes(
+        c.inputs.shape[:-2],
+        c.inv_lengthscales.shape[:-2],
+        c.log_signal_variance.shape[:-1],
+        c.beta.shape[:-2],
+    )
+    lead = torch.broadcast_shapes(mean.shape[:-1], cov.shape[:-2], term_lead)
+    L = math.prod(lead)
+    if math.prod(term_lead) == 1:
+        ctrl = (
+            c.inputs.reshape(1, N, D),
+            c.inv_lengthscales.reshape(1, F, D),
+            c.log_signal_variance.reshape(1, F),
+            c.beta.reshape(1, F, N),
+        )
+    else:  # a batch of controllers
+        ctrl = (
+            c.inputs.expand(*lead, N, D).reshape(L, N, D),
+            c.inv_lengthscales.expand(*lead, F, D).reshape(L, F, D),
+            c.log_signal_variance.expand(*lead, F).reshape(L, F),
+            c.beta.expand(*lead, F, N).reshape(L, F, N),
+        )
+    model = (g.inputs[None], g.inv_lengthscales[None], g.log_signal_variance[None], g.beta[None])
+    state = (mean.expand(*lead, D).reshape(L, D), cov.expand(*lead, D, D).reshape(L, D, D))
+    args: list[Tensor | None] = [
+        t if t.is_contiguous() else t.contiguous() for t in (*state, *ctrl)
+    ]
+    args.append(mean.new_empty(0) if amplitude is None else amplitude.contiguous())
+    args += [t if t.is_contiguous() else t.contiguous() for t in model]
+    args.append(None if g.inv_k is None else g.inv_k.detach())
+    return tuple(lead), args
+
+
+def fused_propagate_step(
+    mean: Tensor,
+    cov: Tensor,
+    controller_terms: SETerms,
+    amplitude: Tensor | None,
+    squash: str | None,
+    model_terms: SETerms,
+) -> tuple[Tensor, Tensor, Tensor] | None:
+    """One step ``N(m, S) -> N(m', S')`` by the fused operation, or ``None`` where it does not
+    apply.
+
+    Args:
+        mean: ``(..., D)``, cov: ``(..., D, D)`` state distribution at ``t - 1``.
+        controller_terms: the RBF network as a GP mean (:class:`SETerms` with ``F`` outputs and
+            ``D`` inputs, ``inv_k=None``); tensors may carry leading batch dims that broadcast
+            with ``mean`` (a batch of controllers).
+        amplitude: ``(F,)`` maximal action of the saturation, or ``None`` without one.
+        squash: ``"sin"``, ``"sat"`` or ``None`` (no saturation).
+        model_terms: the dynamics GP's :class:`SETerms` (inputs ``[x, u]``, ``D`` outputs), no
+            batch dims.
+
+    Returns:
+        ``(m', S', bad)``: ``(..., D)``, ``(..., D, D)`` (symmetrised) and ``bad: (...)`` bool,
+        true where ``S'`` has no Cholesky factor (the caller applies
+        :func:`~safe_pilco.pilco.psd_guard`).
+    """
+    flat = _flatten(mean, cov, controller_terms, amplitude, squash, model_terms)
+    if flat is None:
+        return None
+    lead, args = flat
+    D = mean.shape[-1]
+    m_next, s_next, bad = _PilcoStep.apply(*args, _SQUASH_CODES[squash])
+    return m_next.reshape(*lead, D), s_next.reshape(*lead, D, D), bad.reshape(lead).bool()
+
+
+class _PilcoRollout(torch.autograd.Function):
+    """``(m_0, S_0) -> (m_t, S_t)_{t=0..T}``: :class:`_PilcoStep` ``T`` times in one C++ call, with
+    the backward pass through time in one call (the per-step saved tensors stay in C++ and are
+    released step by step). Inputs as :class:`_PilcoStep`'s, plus the horizon."""
+
+    @staticmethod
+    def forward(  # type: ignore[override]
+        ctx,
+        mean,
+        cov,
+        cX,
+        cil,
+        clsf,
+        cbeta,
+        amp,
+        gX,
+        gil,
+        glsf,
+        gbeta,
+        inv_k,
+        squash_code,
+        horizon,
+    ):
+        module = _fused.load_fused()
+        assert module is not None
+        need = ctx.needs_input_grad
+        need_ctrl = any(need[2:6])
+        need_model = any(need[7:11])
+        need_grad = any(need[:2]) or need_ctrl or need_model
+        try:
+            means, covs, bad, state = module.pilco_rollout_forward(
+                mean,
+                cov,
+                cX,
+                cil,
+                clsf,
+                cbeta,
+                amp,
+                squash_code,
+                gX,
+                gil,
+                glsf,
+                gbeta,
+                mean.new_empty(0) if inv_k is None else inv_k,
+                horizon,
+                need_grad,
+                need_ctrl,
+                need_model,
+            )
+        except RuntimeError as exc:
+            if "cholesky failed" in str(exc):
+                raise torch.linalg.LinAlgError(str(exc).splitlines()[0]) from None
+            raise
+        if need_grad:
+            ctx.save_for_backward(cX, cil, clsf, cbeta, amp, gX, gil, glsf, gbeta)
+            ctx.state = state
+        ctx.squash_code = squash_code
+        ctx.need_ctrl, ctx.need_model = need_ctrl, need_model
+        ctx.mark_non_differentiable(bad)
+        return means, covs, bad
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g_means, g_covs, _g_bad):  # type: ignore[override]
+        cX, cil, clsf, cbeta, amp, gX, gil, glsf, gbeta = ctx.saved_tensors
+        grads = _fused.load_fused().pilco_rollout_backward(  # type: ignore[union-attr]
+            ctx.state,
+            cX,
+            cil,
+            clsf,
+            cbeta,
+            amp,
+            ctx.squash_code,
+            gX,
+            gil,
+            glsf,
+            gbeta,
+            g_means.contiguous(),
+            g_covs.contiguous(),
+            ctx.need_ctrl,
+            ctx.need_model,
+        )
+        need = ctx.needs_input_grad
+        g = [gr if need[i] else None for i, gr in enumerate(grads[:6])]
+        g_model = [gr if need[7 + i] else None for i, gr in enumerate(grads[6:])]
+        return (*g, None, *g_model, None, None, None)
+
+
+def fused_rollout(
+    mean: Tensor,
+    cov: Tensor,
+    controller_terms: SETerms,
+    amplitude: Tensor | None,
+    squash: str | None,
+    model_terms: SETerms,
+    horizon: int,
+) -> tuple[Tensor, Tensor, Tensor] | None:
+    """``horizon`` steps of :func:`fused_propagate_step` in one operation, or ``None`` where it
+    does not apply (arguments as there).
+
+    Returns:
+        ``(means, covs, bad)``: ``(..., T+1, D)``, ``(..., T+1, D, D)`` (index 0 the initial
+        distribution) and ``bad: (..., T)`` bool, true where a step's covariance has no Cholesky
+        factor (the caller then takes the per-step path, which applies
+        :func:`~safe_pilco.pilco.psd_guard`). A failed Cholesky inside a step raises
+        :class:`torch.linalg.LinAlgError` naming the step.
+    """
+    flat = _flatten(mean, cov, controller_terms, amplitude, squash, model_terms)
+    if flat is None:
+        return None
+    lead, args = flat
+    D = mean.shape[-1]
+    means, covs, bad = _PilcoRollout.apply(*args, _SQUASH_CODES[squash], int(horizon))
+    T1 = int(horizon) + 1
+    return (
+        means.reshape(*lead, T1, D),
+        covs.reshape(*lead, T1, D, D),
+        bad.reshape(*lead, T1 - 1).bool(),
+    )

@@ -1,0 +1,362 @@
+"""Tests of the fused whole-operation paths against the composed pure-torch reference.
+
+* :class:`safe_pilco.moments.se._SEMoments` (the whole of ``se_moment_match_factor`` in C++, with a
+  hand-derived backward);
+* :func:`safe_pilco.moments.fused_step.fused_propagate_step` and
+  :func:`~safe_pilco.moments.fused_step.fused_rollout` (a whole PILCO step / rollout).
+
+The reference is the composed torch path with autograd (``se.USE_FUSED = False``); values and
+gradients must agree to rounding (float64) and ``gradcheck`` must pass on the fused operations
+alone. Skipped, with the reason, only where the kernel cannot be built.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import pytest
+import torch
+
+import safe_pilco.moments.fused_step as fused_step
+import safe_pilco.moments.se as se
+from safe_pilco import MGPR, PILCO, NumericalError, RBFController, SaturatingCost, propagate_step
+from safe_pilco.moments import fused
+from safe_pilco.moments.se import SETerms, se_moment_match_factor
+
+DT = torch.float64
+pytestmark = pytest.mark.usefixtures("single_thread")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def kernel():
+    module = fused.load_fused()
+    if module is None:
+        pytest.skip(f"fused kernel unavailable on this machine: {fused.unavailable_reason()}")
+    return module
+
+
+@contextmanager
+def _mode(mode: str) -> Iterator[None]:
+    """``torch``: no C++; ``kernel``: only the (n, n) pass; ``moments``: whole SE moment matching;
+    ``fused``: everything (the default)."""
+    before = (se.USE_FUSED, se.USE_FUSED_MOMENTS, fused_step.USE_FUSED_STEP)
+    se.USE_FUSED = mode != "torch"
+    se.USE_FUSED_MOMENTS = mode in ("moments", "fused")
+    fused_step.USE_FUSED_STEP = mode == "fused"
+    try:
+        yield
+    finally:
+        se.USE_FUSED, se.USE_FUSED_MOMENTS, fused_step.USE_FUSED_STEP = before
+
+
+def _close(got: torch.Tensor, want: torch.Tensor, name: str, rtol: float = 1e-11) -> None:
+    scale = max(1e-300, float(want.detach().abs().max())) if want.numel() else 1.0
+    torch.testing.assert_close(
+        got, want, rtol=rtol, atol=rtol * scale, msg=lambda m: f"{name}: {m}"
+    )
+
+
+def _se_inputs(n, E, D, term_lead=(), lead=(), latent=True, seed=0, dtype=DT):
+    gen = torch.Generator().manual_seed(seed)
+    X = torch.randn(*term_lead, n, E, generator=gen, dtype=dtype)
+    inv_ell = 0.5 + torch.rand(*term_lead, D, E, generator=gen, dtype=dtype)
+    log_sf2 = 0.3 * torch.randn(*term_lead, D, generator=gen, dtype=dtype)
+    beta = torch.randn(*term_lead, D, n, generator=gen, dtype=dtype)
+    inv_k = None
+    if latent:
+        A = torch.randn(D, n, n, generator=gen, dtype=dtype)
+        inv_k = A @ A.transpose(-1, -2) / n
+    mean = 0.5 * torch.randn(*lead, E, generator=gen, dtype=dtype)
+    B = torch.randn(*lead, E, E, generator=gen, dtype=dtype)
+    cov = 0.3 * B @ B.transpose(-1, -2) / E + 0.01 * torch.eye(E, dtype=dtype)
+    return [X, inv_ell, log_sf2, beta], inv_k, mean, cov
+
+
+# (n, E, D, terms' batch dims, inputs' batch dims, latent variance)
+SE_CASES = [
+    (7, 3, 2, (), (), True),
+    (9, 5, 4, (), (3,), True),
+    (6, 4, 1, (), (), False),
+    (8, 4, 2, (3,), (3,), False),
+    (5, 3, 3, (2, 1), (2, 4), False),
+    (130, 5, 4, (), (2,), True),  # several column chunks of the (n, n) pass
+]
+
+
+@pytest.mark.parametrize("case", SE_CASES, ids=[f"n{c[0]}-E{c[1]}-D{c[2]}" for c in SE_CASES])
+def test_se_moments_match_the_composed_torch_path(case):
+    n, E, D, term_lead, lead, latent = case
+    terms, inv_k, mean, cov = _se_inputs(n, E, D, term_lead, lead, latent)
+    leaves = [t.clone().requires_grad_() for t in (mean, cov, *terms)]
+
+    def run(mode: str) -> list[torch.Tensor]:
+        m, S, *tt = leaves
+        with _mode(mode):
+            outs = se_moment_match_factor(m, S, SETerms(*tt, inv_k))
+        gen = torch.Generator().manual_seed(1)
+        loss = sum((o * torch.randn(o.shape, generator=gen, dtype=DT)).sum() for o in outs)
+        return [o.detach() for o in outs] + list(torch.autograd.grad(loss, leaves))
+
+    names = [
+        "mean_f",
+        "cov_f",
+        "factor",
+        "d mean",
+        "d cov",
+        "d X",
+        "d inv_ell",
+        "d log_sf2",
+        "d beta",
+    ]
+    for name, got, want in zip(names, run("moments"), run("torch"), strict=True):
+        _close(got, want, name)
+
+
+def test_se_moments_gradcheck():
+    terms, inv_k, mean, cov = _se_inputs(6, 3, 2, (), (2,), True, seed=3)
+
+    def fn(m, S, X, inv_ell, log_sf2, beta):
+        S = 0.5 * (S + S.transpose(-1, -2))  # the operation reads a symmetric covariance
+        with _mode("moments"):
+            return se_moment_match_factor(m, S, SETerms(X, inv_ell, log_sf2, beta, inv_k))
+
+    inputs = [t.clone().requires_grad_() for t in (mean, cov, *terms)]
+    assert torch.autograd.gradcheck(fn, inputs)
+
+
+def test_se_moments_float32_matches_float64():
+    terms, inv_k, mean, cov = _se_inputs(40, 5, 4, (), (2,), True, seed=4)
+    with _mode("moments"):
+        want = se_moment_match_factor(mean, cov, SETerms(*terms, inv_k))
+        f32 = [t.float() for t in terms]
+        got = se_moment_match_factor(mean.float(), cov.float(), SETerms(*f32, inv_k.float()))
+    for name, g, w in zip(["mean_f", "cov_f", "factor"], got, want, strict=True):
+        assert g.dtype == torch.float32
+        _close(g.double(), w, name, rtol=1e-4)
+
+
+def test_se_moments_non_positive_definite_input_raises_linalg_error():
+    terms, inv_k, mean, cov = _se_inputs(6, 3, 2)
+    bad = cov - 5.0 * torch.eye(3, dtype=DT)  # B = Λ^-½ S Λ^-½ + I is then indefinite
+    with _mode("moments"), pytest.raises(torch.linalg.LinAlgError, match="cholesky failed"):
+        se_moment_match_factor(mean, bad, SETerms(*terms, inv_k))
+
+
+def test_se_moments_falls_back_where_it_does_not_apply():
+    """A differentiable inv_k is not supported by the fused operation: the composed path runs
+    (and refuses it, as it always did)."""
+    terms, inv_k, mean, cov = _se_inputs(6, 3, 2)
+    with _mode("moments"), pytest.raises(ValueError, match="M: exp_bilinear_sum treats M"):
+        se_moment_match_factor(mean, cov, SETerms(*terms, inv_k.requires_grad_()))
+
+
+# ------------------------------------------------------------------------ whole step / rollout
+def _problem(n=25, squash="sin", max_action=1.0, restarts=None, init_lead=(), horizon=6, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    D, F = 3, 1
+    X = torch.randn(n, D + F, generator=gen, dtype=DT)
+    Y = 0.2 * torch.sin(X[:, :D] + X[:, D:]) + 0.01 * torch.randn(n, D, generator=gen, dtype=DT)
+    model = MGPR(
+        X,
+        Y,
+        lengthscales=torch.full((D + F,), 1.2),
+        signal_variance=torch.full((D,), 0.05),
+        noise_variance=torch.full((D,), 1e-3),
+    )
+    ctrl = RBFController(D, F, 12, max_action=max_action, squash=squash, generator=gen)
+    if restarts:
+        ctrl = ctrl.batched(restarts, generator=gen)
+    m0 = 0.1 * torch.randn(*init_lead, D, generator=gen, dtype=DT)
+    cost = SaturatingCost(torch.ones(D, dtype=DT), torch.eye(D, dtype=DT))
+    return PILCO(model, ctrl, cost, horizon, m0, 0.05 * torch.eye(D, dtype=DT)), ctrl
+
+
+STEP_CASES = [
+    ("sin", 1.0, None, ()),
+    ("sat", 2.0, None, ()),
+    ("sin", None, None, ()),  # no saturation
+    ("sin", 1.0, 3, ()),  # a batch of 3 controllers
+    ("sat", 1.5, None, (2,)),  # 2 initial distributions
+    ("sat", 1.0, 2, (3,)),  # both
+]
+
+
+@pytest.mark.parametrize(
+    "case", STEP_CASES, ids=[f"{c[0]}-e{c[1]}-R{c[2]}-init{len(c[3])}" for c in STEP_CASES]
+)
+def test_rollout_matches_the_composed_torch_path(case):
+    squash, max_action, restarts, init_lead = case
+    pilco, ctrl = _problem(
+        squash=squash, max_action=max_action, restarts=restarts, init_lead=init_lead
+    )
+    calls = {"rollout": 0}
+    real = fused_step._PilcoRollout.apply
+
+    def counted(*args):
+        calls["rollout"] += 1
+        return real(*args)
+
+    def run(mode: str) -> list[torch.Tensor]:
+        ctrl.zero_grad()
+        with _mode(mode):
+            means, covs = pilco.propagate()
+            J = pilco.trajectory_cost(means, covs)
+        gen = torch.Generator().manual_seed(2)
+        loss = J.sum() + (means * torch.randn(means.shape, generator=gen, dtype=DT)).sum()
+        loss.backward()
+        return [means.detach(), covs.detach()] + [p.grad.clone() for p in ctrl.parameters()]
+
+    fused_step._PilcoRollout.apply = counted
+    try:
+        got = run("fused")
+    finally:
+        fused_step._PilcoRollout.apply = real
+    assert calls["rollout"] == 1
+    want = run("torch")
+    names = ["means", "covs"] + [f"d {n}" for n, _ in ctrl.named_parameters()]
+    for name, g, w in zip(names, got, want, strict=True):
+        _close(g, w, name)
+
+
+def test_single_fused_step_matches_composed_step_including_model_gradients():
+    """propagate_step's fused path, with gradients for the initial distribution, the controller
+    and the GP's own terms (all inputs of the operation)."""
+    pilco, ctrl = _problem(squash="sat", max_action=1.5, n=15)
+    g = pilco.model.posterior_terms()
+    model_leaves = [
+        t.detach().clone().requires_grad_()
+        for t in (g.inputs, g.inv_lengthscales, g.log_signal_variance, g.beta)
+    ]
+    m0 = torch.tensor([0.1, -0.2, 0.05], dtype=DT, requires_grad=True)
+    S0 = (0.04 * torch.eye(3, dtype=DT) + 0.01).requires_grad_()
+    leaves = [m0, S0, *ctrl.parameters(), *model_leaves]
+
+    def run(mode: str) -> list[torch.Tensor]:
+        with _mode(mode):
+            terms = SETerms(*model_leaves, g.inv_k)
+            m1, S1 = propagate_step(m0, S0, ctrl.moment_matcher(), terms)
+        gen = torch.Generator().manual_seed(3)
+        loss = sum((o * torch.randn(o.shape, generator=gen, dtype=DT)).sum() for o in (m1, S1))
+        return [m1.detach(), S1.detach(), *torch.autograd.grad(loss, leaves)]
+
+    for i, (got, want) in enumerate(zip(run("fused"), run("torch"), strict=True)):
+        _close(got, want, f"output {i}")
+
+
+def test_rollout_gradcheck():
+    pilco, ctrl = _problem(n=8, squash="sat", max_action=1.0, horizon=3, seed=5)
+    terms = ctrl._terms()
+    g = pilco.model.posterior_terms()
+    m0, S0 = pilco.initial_mean.clone(), pilco.initial_cov.clone()
+    ctrl_leaves = [
+        t.detach().clone().requires_grad_()
+        for t in (terms.inputs, terms.inv_lengthscales, terms.log_signal_variance, terms.beta)
+    ]
+
+    def fn(m, S, cX, cil, clsf, cbeta):
+        S = 0.5 * (S + S.transpose(-1, -2))
+        out = fused_step.fused_rollout(
+            m, S, SETerms(cX, cil, clsf, cbeta, None), ctrl.max_action, "sat", g, 3
+        )
+        assert out is not None
+        return out[0], out[1]
+
+    inputs = [m0.requires_grad_(), S0.requires_grad_(), *ctrl_leaves]
+    assert torch.autograd.gradcheck(fn, inputs)
+
+
+def test_rollout_backward_twice_with_a_retained_graph_gives_the_same_gradient():
+    pilco, ctrl = _problem()
+    J = pilco.expected_cost()
+    first = torch.autograd.grad(J, list(ctrl.parameters()), retain_graph=True)
+    second = torch.autograd.grad(J, list(ctrl.parameters()))
+    for a, b in zip(first, second, strict=True):
+        assert torch.equal(a, b)
+
+
+def test_rollout_float32_close_to_float64():
+    pilco, ctrl = _problem(n=30)
+    want = pilco.expected_cost().detach()
+    model32 = MGPR(
+        pilco.model.X.float(),
+        pilco.model.Y.float(),
+        lengthscales=torch.full((4,), 1.2),
+        signal_variance=torch.full((3,), 0.05),
+        noise_variance=torch.full((3,), 1e-3),
+    )
+    ctrl32 = RBFController(3, 1, 12, max_action=1.0, dtype=torch.float32)
+    ctrl32.load_state_dict({k: v.float() for k, v in ctrl.state_dict().items()})
+    pilco32 = PILCO(
+        model32,
+        ctrl32,
+        pilco.cost,
+        pilco.horizon,
+        pilco.initial_mean.float(),
+        pilco.initial_cov.float(),
+    )
+    calls = {"n": 0}
+    real = fused_step._PilcoRollout.apply
+
+    def counted(*args):
+        calls["n"] += 1
+        return real(*args)
+
+    fused_step._PilcoRollout.apply = counted
+    try:
+        got = pilco32.expected_cost()
+    finally:
+        fused_step._PilcoRollout.apply = real
+    assert calls["n"] == 1 and got.dtype == torch.float32
+    _close(got.double(), want, "expected cost", rtol=1e-4)
+
+
+def test_rollout_falls_back_to_the_guarded_per_step_path_when_a_step_needs_psd_guard(
+    monkeypatch,
+):
+    """A step whose covariance has no Cholesky factor is redone by the per-step path (which
+    applies psd_guard); the result is the per-step path's."""
+    pilco, _ = _problem()
+    with _mode("torch"):
+        want = pilco.propagate()
+    real = fused_step.fused_rollout
+
+    def flagged(*args, **kwargs):
+        means, covs, bad = real(*args, **kwargs)
+        return means, covs, torch.ones_like(bad)
+
+    monkeypatch.setattr("safe_pilco.pilco.fused_rollout", flagged)
+    got = pilco.propagate()
+    for g, w in zip(got, want, strict=True):
+        _close(g, w, "per-step result")
+
+
+def test_rollout_cholesky_failure_names_the_step():
+    """NaN controller targets make the first joint state-action covariance NaN: the model's
+    Cholesky fails inside the fused rollout, reported as NumericalError naming the step."""
+    pilco, ctrl = _problem()
+    with torch.no_grad():
+        ctrl.targets.fill_(float("nan"))
+    with pytest.raises(NumericalError, match=r"step 1 failed: .*cholesky failed"):
+        pilco.propagate()
+
+
+def test_features_and_linear_controllers_keep_the_composed_path():
+    """The fused rollout only takes the RBF network without state features."""
+    from safe_pilco import LinearController
+
+    pilco, _ = _problem()
+    pilco.controller = LinearController(3, 1, max_action=1.0)
+    calls = {"n": 0}
+    real = fused_step._PilcoRollout.apply
+
+    def counted(*args):
+        calls["n"] += 1
+        return real(*args)
+
+    fused_step._PilcoRollout.apply = counted
+    try:
+        pilco.expected_cost()
+    finally:
+        fused_step._PilcoRollout.apply = real
+    assert calls["n"] == 0
