@@ -23,6 +23,7 @@
 
 #include <ATen/Parallel.h>
 
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <limits>
@@ -298,20 +299,23 @@ std::vector<at::Tensor> se_moments_forward(const at::Tensor& mean, const at::Ten
   at::Tensor xref = X.mean(1);  // (Lt, E)
   std::vector<int64_t> ia, ib;
   pair_outputs(D, ia, ib);
-  bool ok = true;
+  std::vector<char> ok_entry(L, 1);
   AT_DISPATCH_FLOATING_TYPES(dtype, "se_moments_forward", [&] {
     Inputs<scalar_t> in{mean.data_ptr<scalar_t>(), cov.data_ptr<scalar_t>(),
                         X.data_ptr<scalar_t>(),    il.data_ptr<scalar_t>(),
                         lsf.data_ptr<scalar_t>(),  beta.data_ptr<scalar_t>(),
                         xref.data_ptr<scalar_t>(), latent};
     Sizes z{L, Lt, n, E, D, P};
+    // The batch entries are independent (each writes its own slices; with one shared GP only
+    // entry 0 writes V, BA, BB): split between threads.
+    at::parallel_for(0, L, 1, [&](int64_t l0, int64_t l1) {
     std::vector<scalar_t> bscratch(2 * P * n);
-    for (int64_t l = 0; l < L && ok; ++l) {
+    for (int64_t l = l0; l < l1; ++l) {
       const int64_t lt = Lt == 1 ? 0 : l;
       const bool own = Lt > 1 || l == 0;  // this entry writes V, BA, BB of its GP
       scalar_t* ba = own ? BA.data_ptr<scalar_t>() + lt * P * n : bscratch.data();
       scalar_t* bb = own ? BB.data_ptr<scalar_t>() + lt * P * n : bscratch.data() + P * n;
-      ok = forward_entry<scalar_t>(
+      ok_entry[l] = forward_entry<scalar_t>(
           z, in, l, ia, ib, mean_f.data_ptr<scalar_t>() + l * D,
           factor.data_ptr<scalar_t>() + l * E * D, tb.data_ptr<scalar_t>() + l * D * n * E,
           q.data_ptr<scalar_t>() + l * D * n, binv.data_ptr<scalar_t>() + l * D * E * E,
@@ -320,7 +324,9 @@ std::vector<at::Tensor> se_moments_forward(const at::Tensor& mean, const at::Ten
           V.data_ptr<scalar_t>() + lt * P * n * k, s.data_ptr<scalar_t>() + l * P * n, ba, bb,
           own);
     }
+    });
   });
+  const bool ok = std::all_of(ok_entry.begin(), ok_entry.end(), [](char c) { return c != 0; });
   TORCH_CHECK(ok, "se_moments_forward: cholesky failed (the input covariance is not positive "
                   "semi-definite or not finite)");
   const at::Tensor Ve = V.expand({L, P, n, k}), BAe = BA.expand({L, P, n});
@@ -379,11 +385,12 @@ std::vector<at::Tensor> se_moments_backward(
   AT_DISPATCH_FLOATING_TYPES(mean.scalar_type(), "se_moments_backward", [&] {
     using st = scalar_t;
     const st half = st(0.5);
+    auto entries = [&](int64_t l0, int64_t l1) {
     std::vector<st> nu(n * E), g_nu(n * E), g_il_l(D * E), g_lam(D * E), g_lsf_l(D),
         g_beta_l(D * n), gA(E * E), gB(E * E), work(E * E), g_w(E), g_T(E * E), g_p(E), lam_a(E),
         lam_b(E), p(E), w(E), av(E), bv(E), ta(E), tbv(E), gv(E), g_nut(E), g_t(E), g_a(E),
         g_b(E), g_y(P), g_mu(D);
-    for (int64_t l = 0; l < L; ++l) {
+    for (int64_t l = l0; l < l1; ++l) {
       const int64_t lt = Lt == 1 ? 0 : l;
       const st* m = mean.data_ptr<st>() + l * E;
       const st* S = cov.data_ptr<st>() + l * E * E;
@@ -603,6 +610,10 @@ std::vector<at::Tensor> se_moments_backward(
         for (int64_t i = 0; i < D * n; ++i) gb[i] += g_beta_l[i];
       }
     }
+    };
+    // Entries write their own slices, except the gradients of a GP shared by all of them.
+    if (Lt == L || !need_term_grad) at::parallel_for(0, L, 1, entries);
+    else entries(0, L);
   });
   auto or_empty = [&](const at::Tensor& t) { return t.defined() ? t : at::empty({0}, opts); };
   return {g_mean, g_cov, or_empty(g_X), or_empty(g_il), or_empty(g_lsf), or_empty(g_beta)};
