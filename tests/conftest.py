@@ -7,6 +7,7 @@ helper module). Monte-Carlo tolerances are ``K_SE`` standard errors computed fro
 from __future__ import annotations
 
 import math
+import os
 from types import SimpleNamespace
 
 import pytest
@@ -184,6 +185,25 @@ def _gp0_reference(
 def gp0_reference():
     """Naive PILCO ``gp0``: ``gp0_reference(X, Y, ell, sf2, sn2, m, S, latent=True)``."""
     return _gp0_reference
+
+
+@pytest.fixture(scope="session")
+def fused_kernel():
+    """The compiled C++ kernel module (built on first use, cached on disk).
+
+    Where it cannot be built the test is skipped with the reason, unless
+    ``SAFE_PILCO_REQUIRE_FUSED=1`` (set by ``.ci/run``): then it fails, so that a broken build
+    cannot pass CI by skipping every test of the kernel.
+    """
+    from safe_pilco.moments import fused
+
+    module = fused.load_fused()
+    if module is None:
+        reason = f"fused kernel unavailable on this machine: {fused.unavailable_reason()}"
+        if os.environ.get("SAFE_PILCO_REQUIRE_FUSED", "") == "1":
+            pytest.fail(reason + " (SAFE_PILCO_REQUIRE_FUSED=1)")
+        pytest.skip(reason)
+    return module
 
 
 @pytest.fixture

@@ -29,12 +29,9 @@ OUTPUTS = ("y", "jac_u", "jac_v", "col_sum", "jac_ba", "q_t_beta_a")
 
 
 @pytest.fixture(scope="module")
-def kernel() -> ModuleType:
-    """The compiled kernel (built on first use, cached on disk); skip where it cannot be built."""
-    module = fused.load_fused()
-    if module is None:
-        pytest.skip(f"fused kernel unavailable on this machine: {fused.unavailable_reason()}")
-    return module
+def kernel(fused_kernel) -> ModuleType:
+    """The compiled kernel (see the ``fused_kernel`` fixture of conftest.py)."""
+    return fused_kernel
 
 
 @contextmanager

@@ -21,7 +21,6 @@ import torch
 import safe_pilco.moments.fused_step as fused_step
 import safe_pilco.moments.se as se
 from safe_pilco import MGPR, PILCO, NumericalError, RBFController, SaturatingCost, propagate_step
-from safe_pilco.moments import fused
 from safe_pilco.moments.se import SETerms, se_moment_match_factor
 
 DT = torch.float64
@@ -29,11 +28,9 @@ pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 @pytest.fixture(scope="module", autouse=True)
-def kernel():
-    module = fused.load_fused()
-    if module is None:
-        pytest.skip(f"fused kernel unavailable on this machine: {fused.unavailable_reason()}")
-    return module
+def kernel(fused_kernel):
+    """The compiled kernel (see the ``fused_kernel`` fixture of conftest.py)."""
+    return fused_kernel
 
 
 @contextmanager
