@@ -55,6 +55,11 @@ def propagate_step(
            which is singular under a linear controller), PILCO's linear-Gaussian link otherwise;
         4. ``m_t = m + μ_Δ``, ``S_t = S + Σ_Δ + Cov[x, Δ] + Cov[x, Δ]ᵀ`` (symmetrised, and made
            positive semi-definite by :func:`psd_guard` if round-off broke it).
+
+    Without features, with an RBF controller and an SE GP on CPU, steps 2–4 run as one fused C++
+    operation with a hand-derived backward
+    (:func:`~safe_pilco.moments.fused_step.fused_propagate_step`); this composed path is the
+    reference it is tested against and the fallback everywhere else.
     """
     if features is None or features.is_identity:
         spec = getattr(controller_moments, "se_step_spec", None)
@@ -261,6 +266,11 @@ class PILCO:
             initial distribution); with a batch of ``R`` controllers (:meth:`Controller.batched`)
             ``(R, ..., T+1, D)`` and ``(R, ..., T+1, D, D)``. Raises :class:`NumericalError` if the
             prediction is not finite.
+
+        Where :func:`~safe_pilco.moments.fused_step.fused_rollout` applies (no state features,
+        an RBF controller, an SE GP, CPU) the ``T`` steps are one C++ operation and one autograd
+        node; otherwise, or when a step's covariance needed :func:`psd_guard`, they are
+        :func:`propagate_step` in a loop.
         """
         steps = self.horizon if horizon is None else int(horizon)
         try:

@@ -425,121 +425,155 @@ std::vector<at::Tensor> se_moments_backward(
         g_y[pp] = a == b ? gcf[a * D + a] : gcf[a * D + b] + gcf[b * D + a];
       }
 
-      // Step 2 backward, pair by pair.
-      for (int64_t pp = 0; pp < P; ++pp) {
-        const int64_t a = ia[pp], bo = ib[pp];
-        const st gy = g_y[pp];
-        if (gy == 0) continue;
-        const st* Ri = rinv.data_ptr<st>() + (l * P + pp) * E * E;
-        const st* T = tmat.data_ptr<st>() + (l * P + pp) * E * E;
-        const st* JU = jac_u.data_ptr<st>() + (l * P + pp) * n * k;
-        const st* CS = col_sum.data_ptr<st>() + (l * P + pp) * n;
-        for (int64_t e = 0; e < E; ++e) {
-          lam_a[e] = il_l[a * E + e] * il_l[a * E + e];
-          lam_b[e] = il_l[bo * E + e] * il_l[bo * E + e];
-          p[e] = std::sqrt(lam_a[e] + lam_b[e]);
-          w[e] = lam_b[e] * (m[e] - xr[e]);
-        }
-        std::fill(g_T.begin(), g_T.end(), st(0));
-        std::fill(g_w.begin(), g_w.end(), st(0));
-        st g_rho_sum = 0, g_s_sum = 0;
-        st* g_lam_a = g_lam.data() + a * E;
-        st* g_lam_b = g_lam.data() + bo * E;
-        for (int64_t i = 0; i < n; ++i) {
-          const st* nui = nu.data() + i * E;
-          st* gnui = g_nu.data() + i * E;
-          const st g_rho = gy * JU[i * k + E];
-          const st g_s = gy * CS[i];
-          g_rho_sum += g_rho;
-          g_s_sum += g_s;
+      // Step 2 backward, pair by pair; with no gradient for a shared GP's own parameters the
+      // pairs are split between threads (each with its own accumulators, added up after).
+      struct PairAcc {
+        std::vector<st> g_nu, g_lam, g_lsf, gm, gS;
+      };
+      auto pair_pass = [&](int64_t p0, int64_t p1, PairAcc& acc) {
+        std::vector<st> gA(E * E), gB(E * E), work(E * E), g_w(E), g_T(E * E), g_p(E), lam_a(E),
+            lam_b(E), p(E), w(E), av(E), bv(E), ta(E), tbv(E), gv(E), g_t(E), g_a(E), g_b(E);
+        for (int64_t pp = p0; pp < p1; ++pp) {
+          const int64_t a = ia[pp], bo = ib[pp];
+          const st gy = g_y[pp];
+          if (gy == 0) continue;
+          const st* Ri = rinv.data_ptr<st>() + (l * P + pp) * E * E;
+          const st* T = tmat.data_ptr<st>() + (l * P + pp) * E * E;
+          const st* JU = jac_u.data_ptr<st>() + (l * P + pp) * n * k;
+          const st* CS = col_sum.data_ptr<st>() + (l * P + pp) * n;
           for (int64_t e = 0; e < E; ++e) {
-            av[e] = lam_a[e] * nui[e];
-            bv[e] = lam_b[e] * nui[e];
+            lam_a[e] = il_l[a * E + e] * il_l[a * E + e];
+            lam_b[e] = il_l[bo * E + e] * il_l[bo * E + e];
+            p[e] = std::sqrt(lam_a[e] + lam_b[e]);
+            w[e] = lam_b[e] * (m[e] - xr[e]);
           }
-          for (int64_t e = 0; e < E; ++e) {
-            st sa = 0, sb = 0, sw = 0;
-            for (int64_t f = 0; f < E; ++f) {
-              sa += T[e * E + f] * av[f];
-              sb += T[e * E + f] * bv[f];
-              sw += T[e * E + f] * w[f];
-            }
-            ta[e] = sa;   // T a_i
-            tbv[e] = sb;  // T b_i
-            gv[e] = sw;   // T w (reused below)
-          }
-          // U_i = [T a_i, rho_i]: rho_i = c_a - 1/2 sum lam_a nu^2 + (a_i/2 - w)^T T a_i.
-          for (int64_t e = 0; e < E; ++e) g_t[e] = gy * JU[i * k + e];  // d/d(T a_i)
-          for (int64_t e = 0; e < E; ++e) {
-            st s1 = 0;
-            for (int64_t f = 0; f < E; ++f) s1 += T[e * E + f] * g_t[f];
-            g_a[e] = s1 + g_rho * (ta[e] - gv[e]);
-            g_w[e] -= g_rho * ta[e];
-            g_b[e] = g_s * tbv[e];
-          }
-          for (int64_t e = 0; e < E; ++e) {
-            for (int64_t f = 0; f < E; ++f) {
-              g_T[e * E + f] += g_t[e] * av[f] + g_rho * (half * av[e] - w[e]) * av[f] +
-                                half * g_s * bv[e] * bv[f];
-            }
-          }
-          for (int64_t e = 0; e < E; ++e) {
-            const st nsq = nui[e] * nui[e];
-            g_lam_a[e] += -half * g_rho * nsq + g_a[e] * nui[e];
-            g_lam_b[e] += -half * g_s * nsq + g_b[e] * nui[e];
-            gnui[e] += -g_rho * lam_a[e] * nui[e] - g_s * lam_b[e] * nui[e] + lam_a[e] * g_a[e] +
-                       lam_b[e] * g_b[e];
-          }
-        }
-        // rho carries lsf_a - 1/2 log|R|; s carries lsf_b.
-        g_lsf_l[a] += g_rho_sum;
-        g_lsf_l[bo] += g_s_sum;
-        const st g_logdet = -half * g_rho_sum;
-        // w = lam_b o (m - x_ref).
-        for (int64_t e = 0; e < E; ++e) {
-          g_lam_b[e] += g_w[e] * (m[e] - xr[e]);
-          gm[e] += lam_b[e] * g_w[e];
-        }
-        // T = (I - R~^-1) / (p p^T), R~ = p p^T o S + I.
-        for (int64_t e = 0; e < E; ++e) {
-          for (int64_t f = 0; f < E; ++f) {
-            const st pf = p[e] * p[f];
-            gA[e * E + f] = -g_T[e * E + f] / pf;  // d/d(R~^-1)
-          }
-        }
-        spd_inverse_logdet_backward(Ri, gA.data(), g_logdet, E, gB.data(), work.data());
-        std::fill(g_p.begin(), g_p.end(), st(0));
-        for (int64_t e = 0; e < E; ++e) {
-          for (int64_t f = 0; f < E; ++f) {
-            const st pf = p[e] * p[f];
-            gS[e * E + f] += gB[e * E + f] * pf;
-            const st delta = e == f ? st(1) : st(0);
-            const st g_pf = gB[e * E + f] * S[e * E + f] -
-                            g_T[e * E + f] * (delta - Ri[e * E + f]) / (pf * pf);
-            g_p[e] += g_pf * p[f];
-            g_p[f] += g_pf * p[e];
-          }
-        }
-        for (int64_t e = 0; e < E; ++e) {
-          const st g_sum = g_p[e] / (2 * p[e]);  // p = (lam_a + lam_b)^(1/2)
-          g_lam_a[e] += g_sum;
-          g_lam_b[e] += g_sum;
-        }
-        if (need_term_grad) {
-          // V_j = [lam_b o (x_j - x_ref), 1]; beta_a, beta_b.
-          const st* JV = jac_v.data_ptr<st>() + (l * P + pp) * n * k;
-          const st* JBA = jac_ba.data_ptr<st>() + (l * P + pp) * n;
-          const st* JBB = jac_bb.data_ptr<st>() + (l * P + pp) * n;
-          st* gX = g_X.data_ptr<st>() + lt * n * E;
-          for (int64_t j = 0; j < n; ++j) {
+          std::fill(g_T.begin(), g_T.end(), st(0));
+          std::fill(g_w.begin(), g_w.end(), st(0));
+          st g_rho_sum = 0, g_s_sum = 0;
+          st* g_lam_a = acc.g_lam.data() + a * E;
+          st* g_lam_b = acc.g_lam.data() + bo * E;
+          for (int64_t i = 0; i < n; ++i) {
+            const st* nui = nu.data() + i * E;
+            st* gnui = acc.g_nu.data() + i * E;
+            const st g_rho = gy * JU[i * k + E];
+            const st g_s = gy * CS[i];
+            g_rho_sum += g_rho;
+            g_s_sum += g_s;
             for (int64_t e = 0; e < E; ++e) {
-              const st gvc = gy * JV[j * k + e];
-              g_lam_b[e] += gvc * (Xl[j * E + e] - xr[e]);
-              gX[j * E + e] += lam_b[e] * gvc;
+              av[e] = lam_a[e] * nui[e];
+              bv[e] = lam_b[e] * nui[e];
             }
-            g_beta_l[a * n + j] += gy * JBA[j];
-            g_beta_l[bo * n + j] += gy * JBB[j];
+            for (int64_t e = 0; e < E; ++e) {
+              st sa = 0, sb = 0, sw = 0;
+              for (int64_t f = 0; f < E; ++f) {
+                sa += T[e * E + f] * av[f];
+                sb += T[e * E + f] * bv[f];
+                sw += T[e * E + f] * w[f];
+              }
+              ta[e] = sa;   // T a_i
+              tbv[e] = sb;  // T b_i
+              gv[e] = sw;   // T w (reused below)
+            }
+            // U_i = [T a_i, rho_i]: rho_i = c_a - 1/2 sum lam_a nu^2 + (a_i/2 - w)^T T a_i.
+            for (int64_t e = 0; e < E; ++e) g_t[e] = gy * JU[i * k + e];  // d/d(T a_i)
+            for (int64_t e = 0; e < E; ++e) {
+              st s1 = 0;
+              for (int64_t f = 0; f < E; ++f) s1 += T[e * E + f] * g_t[f];
+              g_a[e] = s1 + g_rho * (ta[e] - gv[e]);
+              g_w[e] -= g_rho * ta[e];
+              g_b[e] = g_s * tbv[e];
+            }
+            for (int64_t e = 0; e < E; ++e) {
+              for (int64_t f = 0; f < E; ++f) {
+                g_T[e * E + f] += g_t[e] * av[f] + g_rho * (half * av[e] - w[e]) * av[f] +
+                                  half * g_s * bv[e] * bv[f];
+              }
+            }
+            for (int64_t e = 0; e < E; ++e) {
+              const st nsq = nui[e] * nui[e];
+              g_lam_a[e] += -half * g_rho * nsq + g_a[e] * nui[e];
+              g_lam_b[e] += -half * g_s * nsq + g_b[e] * nui[e];
+              gnui[e] += -g_rho * lam_a[e] * nui[e] - g_s * lam_b[e] * nui[e] + lam_a[e] * g_a[e] +
+                         lam_b[e] * g_b[e];
+            }
+          }
+          // rho carries lsf_a - 1/2 log|R|; s carries lsf_b.
+          acc.g_lsf[a] += g_rho_sum;
+          acc.g_lsf[bo] += g_s_sum;
+          const st g_logdet = -half * g_rho_sum;
+          // w = lam_b o (m - x_ref).
+          for (int64_t e = 0; e < E; ++e) {
+            g_lam_b[e] += g_w[e] * (m[e] - xr[e]);
+            acc.gm[e] += lam_b[e] * g_w[e];
+          }
+          // T = (I - R~^-1) / (p p^T), R~ = p p^T o S + I.
+          for (int64_t e = 0; e < E; ++e) {
+            for (int64_t f = 0; f < E; ++f) {
+              const st pf = p[e] * p[f];
+              gA[e * E + f] = -g_T[e * E + f] / pf;  // d/d(R~^-1)
+            }
+          }
+          spd_inverse_logdet_backward(Ri, gA.data(), g_logdet, E, gB.data(), work.data());
+          std::fill(g_p.begin(), g_p.end(), st(0));
+          for (int64_t e = 0; e < E; ++e) {
+            for (int64_t f = 0; f < E; ++f) {
+              const st pf = p[e] * p[f];
+              acc.gS[e * E + f] += gB[e * E + f] * pf;
+              const st delta = e == f ? st(1) : st(0);
+              const st g_pf = gB[e * E + f] * S[e * E + f] -
+                              g_T[e * E + f] * (delta - Ri[e * E + f]) / (pf * pf);
+              g_p[e] += g_pf * p[f];
+              g_p[f] += g_pf * p[e];
+            }
+          }
+          for (int64_t e = 0; e < E; ++e) {
+            const st g_sum = g_p[e] / (2 * p[e]);  // p = (lam_a + lam_b)^(1/2)
+            g_lam_a[e] += g_sum;
+            g_lam_b[e] += g_sum;
+          }
+          if (need_term_grad) {
+            // V_j = [lam_b o (x_j - x_ref), 1]; beta_a, beta_b.
+            const st* JV = jac_v.data_ptr<st>() + (l * P + pp) * n * k;
+            const st* JBA = jac_ba.data_ptr<st>() + (l * P + pp) * n;
+            const st* JBB = jac_bb.data_ptr<st>() + (l * P + pp) * n;
+            st* gX = g_X.data_ptr<st>() + lt * n * E;
+            for (int64_t j = 0; j < n; ++j) {
+              for (int64_t e = 0; e < E; ++e) {
+                const st gvc = gy * JV[j * k + e];
+                g_lam_b[e] += gvc * (Xl[j * E + e] - xr[e]);
+                gX[j * E + e] += lam_b[e] * gvc;
+              }
+              g_beta_l[a * n + j] += gy * JBA[j];
+              g_beta_l[bo * n + j] += gy * JBB[j];
+            }
           }
         }
+      };
+      auto new_acc = [&]() {
+        return PairAcc{std::vector<st>(n * E, st(0)), std::vector<st>(D * E, st(0)),
+                       std::vector<st>(D, st(0)), std::vector<st>(E, st(0)),
+                       std::vector<st>(E * E, st(0))};
+      };
+      auto merge = [&](const PairAcc& acc) {
+        for (int64_t i = 0; i < n * E; ++i) g_nu[i] += acc.g_nu[i];
+        for (int64_t i = 0; i < D * E; ++i) g_lam[i] += acc.g_lam[i];
+        for (int64_t a = 0; a < D; ++a) g_lsf_l[a] += acc.g_lsf[a];
+        for (int64_t e = 0; e < E; ++e) gm[e] += acc.gm[e];
+        for (int64_t i = 0; i < E * E; ++i) gS[i] += acc.gS[i];
+      };
+      if (!need_term_grad && P > 1 && !at::in_parallel_region() && at::get_num_threads() > 1 &&
+          n * P >= 2048) {
+        const int64_t chunks = std::min<int64_t>(P, at::get_num_threads());
+        std::vector<PairAcc> accs;
+        for (int64_t c = 0; c < chunks; ++c) accs.push_back(new_acc());
+        at::parallel_for(0, chunks, 1, [&](int64_t c0, int64_t c1) {
+          for (int64_t c = c0; c < c1; ++c) pair_pass(P * c / chunks, P * (c + 1) / chunks, accs[c]);
+        });
+        for (const auto& acc : accs) merge(acc);
+      } else {
+        PairAcc acc = new_acc();
+        pair_pass(0, P, acc);
+        merge(acc);
       }
 
       // Step 1 backward, output by output.

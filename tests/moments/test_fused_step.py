@@ -110,6 +110,36 @@ def test_se_moments_match_the_composed_torch_path(case):
         _close(got, want, name)
 
 
+@pytest.mark.parametrize("threads", [2, 3])
+def test_se_moments_with_threads_match_the_composed_torch_path(threads):
+    """A GP without gradients for its own terms (the policy-search case): the backward pass splits
+    the output pairs between threads, and the (n, n) pass its rows."""
+    terms, inv_k, mean, cov = _se_inputs(260, 5, 4, (), (), True, seed=7)
+    leaves = [mean.clone().requires_grad_(), cov.clone().requires_grad_()]
+
+    def run(mode: str) -> list[torch.Tensor]:
+        before = torch.get_num_threads()
+        torch.set_num_threads(threads)
+        try:
+            with _mode(mode):
+                outs = se_moment_match_factor(*leaves, SETerms(*terms, inv_k))
+        finally:
+            torch.set_num_threads(before)
+        gen = torch.Generator().manual_seed(1)
+        loss = sum((o * torch.randn(o.shape, generator=gen, dtype=DT)).sum() for o in outs)
+        torch.set_num_threads(threads)
+        try:
+            grads = torch.autograd.grad(loss, leaves)
+        finally:
+            torch.set_num_threads(before)
+        return [o.detach() for o in outs] + list(grads)
+
+    for name, got, want in zip(
+        ["mean_f", "cov_f", "factor", "d mean", "d cov"], run("moments"), run("torch"), strict=True
+    ):
+        _close(got, want, name)
+
+
 def test_se_moments_gradcheck():
     terms, inv_k, mean, cov = _se_inputs(6, 3, 2, (), (2,), True, seed=3)
 

@@ -1,0 +1,92 @@
+"""Tests of the benchmark scripts' own logic (not of any timing): the scaling figure."""
+
+from __future__ import annotations
+
+import json
+import runpy
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def plot_scaling():
+    return runpy.run_path(str(REPO / "benchmarks" / "plot_scaling.py"), run_name="plot_scaling")
+
+
+def _write(path: Path, rows: list[dict], reference: dict | None = None) -> Path:
+    meta = {"reference_tf_s_gib": reference} if reference else {}
+    path.write_text(json.dumps({"meta": meta, "rows": rows}))
+    return path
+
+
+def _row(n: int, model: str = "exact", path: str = "fused", horizon: int = 40, s: float = 1.0):
+    return {
+        "n": n,
+        "model": model,
+        "horizon": horizon,
+        "path": path,
+        "median_s": s,
+        "min_s": s,
+        "peak_rss_gib": 0.1 * n / 100,
+        "factorise_s": 0.0,
+    }
+
+
+def test_scaling_figure_draws_every_implementation_and_the_reference(plot_scaling, tmp_path):
+    exact = _write(
+        tmp_path / "p.json",
+        [_row(300, s=0.2), _row(100, s=0.1), _row(100, path="torch", s=0.5)],
+        {"100": [0.28, 0.9]},
+    )
+    sparse = _write(tmp_path / "s.json", [_row(1000, "sparse-300", s=0.3)])
+    horizon = _write(tmp_path / "h.json", [_row(1000, horizon=20), _row(1000, horizon=80)])
+    _fig, data = plot_scaling["plot_scaling"](exact, sparse, horizon)
+    curves = data["curves"]
+    assert curves["exact, fused rollout (default)"] == ([100.0, 300.0], [0.1, 0.2], [0.1, 0.3])
+    assert curves["exact, pure torch"][1] == [0.5]
+    assert curves["sparse FITC, M = 300"][0] == [1000.0]
+    assert data["reference"] == {100: (0.28, 0.9)}
+    assert data["horizon n=1000"][0] == [20, 80]
+    out = tmp_path / "fig.png"
+    assert (
+        plot_scaling["main"](
+            [
+                "--exact",
+                str(exact),
+                "--sparse",
+                str(sparse),
+                "--horizon",
+                str(horizon),
+                "--out",
+                str(out),
+                "--dpi",
+                "30",
+            ]
+        )
+        == 0
+    )
+    assert out.stat().st_size > 0
+
+
+def test_scaling_figure_without_results_says_what_it_looked_for(plot_scaling, tmp_path, capsys):
+    missing = tmp_path / "none.json"
+    rc = plot_scaling["main"](
+        [
+            "--exact",
+            str(missing),
+            "--sparse",
+            str(missing),
+            "--horizon",
+            str(missing),
+            "--out",
+            str(tmp_path / "x.png"),
+        ]
+    )
+    assert rc == 1
+    assert "no benchmark results" in capsys.readouterr().err
+    bad = tmp_path / "bad.json"
+    bad.write_text("[1, 2]")
+    assert plot_scaling["main"](["--exact", str(bad), "--out", str(tmp_path / "x.png")]) == 1
