@@ -713,6 +713,22 @@ void unit_sine_backward(const st* mu, const st* C, int64_t K, const st* ms, cons
   }
 }
 
+// The Gaussian whose sines make up the squashing, and their weights: "sin": v = u~ (K = F),
+// weights e; "sat": v = [u~, 3 u~] (K = 2F), weights e [9, 1] / 8. Then g(u~) = sum of
+// weight_a sin(v_a) over the entries a of each action.
+template <typename st>
+void sine_inputs(int kind, const st* amp, const st* mu, const st* C, int64_t F, st* m2, st* C2,
+                 st* mix) {
+  const int64_t K = kind == kSquashSin ? F : 2 * F;
+  for (int64_t a = 0; a < K; ++a) {
+    const int64_t fa = a % F;
+    const st sa = a < F ? st(1) : st(3);
+    m2[a] = sa * mu[fa];
+    for (int64_t b = 0; b < K; ++b) C2[a * K + b] = sa * (b < F ? st(1) : st(3)) * C[fa * F + b % F];
+    mix[a] = kind == kSquashSin ? amp[fa] : amp[fa] * (a < F ? st(9) : st(1)) / st(8);
+  }
+}
+
 // Squashed moments of u~ ~ N(mu, C) (F dims): mean mg, cov Sg, expected derivative dgain.
 template <typename st>
 void squash_forward(int kind, const st* amp, const st* mu, const st* C, int64_t F, st* mg, st* Sg,
@@ -727,13 +743,7 @@ void squash_forward(int kind, const st* amp, const st* mu, const st* C, int64_t 
   }
   const int64_t K = kind == kSquashSin ? F : 2 * F;
   std::vector<st> m2(K), C2(K * K), ms(K), cs(K * K), mix(K);
-  for (int64_t a = 0; a < K; ++a) {
-    const int64_t fa = a % F;
-    const st sa = a < F ? st(1) : st(3);
-    m2[a] = sa * mu[fa];
-    for (int64_t b = 0; b < K; ++b) C2[a * K + b] = sa * (b < F ? st(1) : st(3)) * C[fa * F + b % F];
-    mix[a] = kind == kSquashSin ? amp[fa] : amp[fa] * (a < F ? st(9) : st(1)) / st(8);
-  }
+  sine_inputs<st>(kind, amp, mu, C, F, m2.data(), C2.data(), mix.data());
   unit_sine(m2.data(), C2.data(), K, ms.data(), cs.data());
   for (int64_t a = 0; a < F; ++a) mg[a] = 0;
   for (int64_t i = 0; i < F * F; ++i) Sg[i] = 0;
@@ -763,13 +773,7 @@ void squash_backward(int kind, const st* amp, const st* mu, const st* C, int64_t
   const int64_t K = kind == kSquashSin ? F : 2 * F;
   std::vector<st> m2(K), C2(K * K), ms(K), cs(K * K), mix(K), g_ms(K), g_cs(K * K), g_m2(K, 0),
       g_C2(K * K, 0);
-  for (int64_t a = 0; a < K; ++a) {
-    const int64_t fa = a % F;
-    const st sa = a < F ? st(1) : st(3);
-    m2[a] = sa * mu[fa];
-    for (int64_t b = 0; b < K; ++b) C2[a * K + b] = sa * (b < F ? st(1) : st(3)) * C[fa * F + b % F];
-    mix[a] = kind == kSquashSin ? amp[fa] : amp[fa] * (a < F ? st(9) : st(1)) / st(8);
-  }
+  sine_inputs<st>(kind, amp, mu, C, F, m2.data(), C2.data(), mix.data());
   unit_sine(m2.data(), C2.data(), K, ms.data(), cs.data());
   for (int64_t a = 0; a < K; ++a) {
     g_ms[a] = mix[a] * g_mg[a % F];

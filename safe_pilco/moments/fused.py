@@ -29,6 +29,7 @@ from torch import Tensor
 
 __all__ = [
     "build_seconds",
+    "call_op",
     "compile_flags",
     "exp_bilinear_forward",
     "fused_available",
@@ -318,3 +319,21 @@ def exp_bilinear_forward(
         jac_ba if need_ba else None,
         q_t_beta_a if need_bb else None,
     )
+
+
+def call_op(name: str, *args: object) -> object:
+    """Call the compiled operation ``name`` (built on first use; it must be loadable).
+
+    A failed Cholesky factorisation inside the operation (its ``RuntimeError`` says
+    ``cholesky failed``) is raised as :class:`torch.linalg.LinAlgError` with the first line of
+    the message, as torch's own factorisations do, so that callers handle both paths alike.
+    """
+    module = load_fused()
+    if module is None:
+        raise RuntimeError(f"fused kernel unavailable: {_reason}")
+    try:
+        return getattr(module, name)(*args)
+    except RuntimeError as exc:
+        if "cholesky failed" in str(exc):
+            raise torch.linalg.LinAlgError(str(exc).splitlines()[0]) from None
+        raise

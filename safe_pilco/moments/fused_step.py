@@ -33,6 +33,23 @@ USE_FUSED_STEP = True
 _SQUASH_CODES = {None: 0, "sin": 1, "sat": 2}
 
 
+def _needs(ctx) -> tuple[bool, bool, bool]:
+    """``(any gradient, controller gradients, model gradients)`` of a step or rollout whose
+    inputs are ``mean, cov, 4 controller terms, amplitude, 4 model terms, ...``."""
+    need = ctx.needs_input_grad
+    need_ctrl, need_model = any(need[2:6]), any(need[7:11])
+    return any(need[:2]) or need_ctrl or need_model, need_ctrl, need_model
+
+
+def _input_grads(ctx, grads: list[Tensor]) -> list[Tensor | None]:
+    """The backward's gradients for ``mean, cov, 4 controller terms, amplitude (none), 4 model
+    terms, inv_k (none)`` from the operation's ``[g_mean, g_cov, 4 controller, 4 model]``."""
+    need = ctx.needs_input_grad
+    g = [gr if need[i] else None for i, gr in enumerate(grads[:6])]
+    g_model = [gr if need[7 + i] else None for i, gr in enumerate(grads[6:])]
+    return [*g, None, *g_model, None]
+
+
 class _PilcoStep(torch.autograd.Function):
     """``(m, S) -> (m', S')`` of one step; inputs flattened (see :func:`fused_propagate_step`).
 
@@ -49,35 +66,26 @@ class _PilcoStep(torch.autograd.Function):
     def forward(  # type: ignore[override]
         ctx, mean, cov, cX, cil, clsf, cbeta, amp, gX, gil, glsf, gbeta, inv_k, squash_code
     ):
-        module = _fused.load_fused()
-        assert module is not None
-        need = ctx.needs_input_grad
-        need_ctrl = any(need[2:6])
-        need_model = any(need[7:11])
-        need_grad = any(need[:2]) or need_ctrl or need_model
-        try:
-            out = module.pilco_step_forward(
-                mean,
-                cov,
-                cX,
-                cil,
-                clsf,
-                cbeta,
-                amp,
-                squash_code,
-                gX,
-                gil,
-                glsf,
-                gbeta,
-                mean.new_empty(0) if inv_k is None else inv_k,
-                need_grad,
-                need_ctrl,
-                need_model,
-            )
-        except RuntimeError as exc:
-            if "cholesky failed" in str(exc):
-                raise torch.linalg.LinAlgError(str(exc)) from None
-            raise
+        need_grad, need_ctrl, need_model = _needs(ctx)
+        out = _fused.call_op(
+            "pilco_step_forward",
+            mean,
+            cov,
+            cX,
+            cil,
+            clsf,
+            cbeta,
+            amp,
+            squash_code,
+            gX,
+            gil,
+            glsf,
+            gbeta,
+            mean.new_empty(0) if inv_k is None else inv_k,
+            need_grad,
+            need_ctrl,
+            need_model,
+        )
         m_next, s_next, bad = out[:3]
         if need_grad:
             ctx.save_for_backward(
@@ -97,7 +105,8 @@ class _PilcoStep(torch.autograd.Function):
             g_mean = torch.zeros_like(mean)
         if g_cov is None:
             g_cov = torch.zeros_like(cov)
-        grads = _fused.load_fused().pilco_step_backward(  # type: ignore[union-attr]
+        grads = _fused.call_op(
+            "pilco_step_backward",
             mean,
             cov,
             cX,
@@ -117,10 +126,7 @@ class _PilcoStep(torch.autograd.Function):
             ctx.need_ctrl,
             ctx.need_model,
         )
-        need = ctx.needs_input_grad
-        g = [gr if need[i] else None for i, gr in enumerate(grads[:6])]
-        g_model = [gr if need[7 + i] else None for i, gr in enumerate(grads[6:])]
-        return (*g, None, *g_model, None, None)
+        return (*_input_grads(ctx, grads), None)  # squash_code
 
 
 def _flatten(
@@ -240,36 +246,27 @@ class _PilcoRollout(torch.autograd.Function):
         squash_code,
         horizon,
     ):
-        module = _fused.load_fused()
-        assert module is not None
-        need = ctx.needs_input_grad
-        need_ctrl = any(need[2:6])
-        need_model = any(need[7:11])
-        need_grad = any(need[:2]) or need_ctrl or need_model
-        try:
-            means, covs, bad, state = module.pilco_rollout_forward(
-                mean,
-                cov,
-                cX,
-                cil,
-                clsf,
-                cbeta,
-                amp,
-                squash_code,
-                gX,
-                gil,
-                glsf,
-                gbeta,
-                mean.new_empty(0) if inv_k is None else inv_k,
-                horizon,
-                need_grad,
-                need_ctrl,
-                need_model,
-            )
-        except RuntimeError as exc:
-            if "cholesky failed" in str(exc):
-                raise torch.linalg.LinAlgError(str(exc).splitlines()[0]) from None
-            raise
+        need_grad, need_ctrl, need_model = _needs(ctx)
+        means, covs, bad, state = _fused.call_op(
+            "pilco_rollout_forward",
+            mean,
+            cov,
+            cX,
+            cil,
+            clsf,
+            cbeta,
+            amp,
+            squash_code,
+            gX,
+            gil,
+            glsf,
+            gbeta,
+            mean.new_empty(0) if inv_k is None else inv_k,
+            horizon,
+            need_grad,
+            need_ctrl,
+            need_model,
+        )
         if need_grad:
             ctx.save_for_backward(cX, cil, clsf, cbeta, amp, gX, gil, glsf, gbeta)
             ctx.state = state
@@ -282,7 +279,8 @@ class _PilcoRollout(torch.autograd.Function):
     @torch.autograd.function.once_differentiable
     def backward(ctx, g_means, g_covs, _g_bad):  # type: ignore[override]
         cX, cil, clsf, cbeta, amp, gX, gil, glsf, gbeta = ctx.saved_tensors
-        grads = _fused.load_fused().pilco_rollout_backward(  # type: ignore[union-attr]
+        grads = _fused.call_op(
+            "pilco_rollout_backward",
             ctx.state,
             cX,
             cil,
@@ -299,10 +297,7 @@ class _PilcoRollout(torch.autograd.Function):
             ctx.need_ctrl,
             ctx.need_model,
         )
-        need = ctx.needs_input_grad
-        g = [gr if need[i] else None for i, gr in enumerate(grads[:6])]
-        g_model = [gr if need[7 + i] else None for i, gr in enumerate(grads[6:])]
-        return (*g, None, *g_model, None, None, None)
+        return (*_input_grads(ctx, grads), None, None)  # squash_code, horizon
 
 
 def fused_rollout(

@@ -462,28 +462,21 @@ class _SEMoments(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, mean, cov, X, inv_ell, log_sf2, beta, inv_k):  # type: ignore[override]
-        module = _fused.load_fused()
-        assert module is not None
         need = ctx.needs_input_grad
         need_grad = any(need[:6])
         need_terms = any(need[2:6])
-        empty = mean.new_empty(0)
-        try:
-            out = module.se_moments_forward(
-                mean,
-                cov,
-                X,
-                inv_ell,
-                log_sf2,
-                beta,
-                empty if inv_k is None else inv_k,
-                need_grad,
-                need_terms,
-            )
-        except RuntimeError as exc:
-            if "cholesky failed" in str(exc):
-                raise torch.linalg.LinAlgError(str(exc)) from None
-            raise
+        out = _fused.call_op(
+            "se_moments_forward",
+            mean,
+            cov,
+            X,
+            inv_ell,
+            log_sf2,
+            beta,
+            mean.new_empty(0) if inv_k is None else inv_k,
+            need_grad,
+            need_terms,
+        )
         mean_f, cov_f, factor = out[:3]
         if need_grad:
             ctx.save_for_backward(mean, cov, X, inv_ell, log_sf2, beta, mean_f, *out[3:])
@@ -499,7 +492,8 @@ class _SEMoments(torch.autograd.Function):
         L, E = mean.shape
         D = saved[3].shape[-2]
         zero = mean.new_zeros(())
-        grads = _fused.load_fused().se_moments_backward(  # type: ignore[union-attr]
+        grads = _fused.call_op(
+            "se_moments_backward",
             *saved[:6],
             ctx.latent,
             *saved[6:],

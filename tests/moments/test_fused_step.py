@@ -47,6 +47,23 @@ def _mode(mode: str) -> Iterator[None]:
         se.USE_FUSED, se.USE_FUSED_MOMENTS, fused_step.USE_FUSED_STEP = before
 
 
+@contextmanager
+def _counting_rollouts() -> Iterator[dict[str, int]]:
+    """Count the calls of the fused rollout operation inside the block (``counts["n"]``)."""
+    counts = {"n": 0}
+    real = fused_step._PilcoRollout.apply
+
+    def counted(*args):
+        counts["n"] += 1
+        return real(*args)
+
+    fused_step._PilcoRollout.apply = counted
+    try:
+        yield counts
+    finally:
+        fused_step._PilcoRollout.apply = real
+
+
 def _close(got: torch.Tensor, want: torch.Tensor, name: str, rtol: float = 1e-11) -> None:
     scale = max(1e-300, float(want.detach().abs().max())) if want.numel() else 1.0
     torch.testing.assert_close(
@@ -217,12 +234,6 @@ def test_rollout_matches_the_composed_torch_path(case):
     pilco, ctrl = _problem(
         squash=squash, max_action=max_action, restarts=restarts, init_lead=init_lead
     )
-    calls = {"rollout": 0}
-    real = fused_step._PilcoRollout.apply
-
-    def counted(*args):
-        calls["rollout"] += 1
-        return real(*args)
 
     def run(mode: str) -> list[torch.Tensor]:
         ctrl.zero_grad()
@@ -234,12 +245,9 @@ def test_rollout_matches_the_composed_torch_path(case):
         loss.backward()
         return [means.detach(), covs.detach()] + [p.grad.clone() for p in ctrl.parameters()]
 
-    fused_step._PilcoRollout.apply = counted
-    try:
+    with _counting_rollouts() as calls:
         got = run("fused")
-    finally:
-        fused_step._PilcoRollout.apply = real
-    assert calls["rollout"] == 1
+    assert calls["n"] == 1
     want = run("torch")
     names = ["means", "covs"] + [f"d {n}" for n, _ in ctrl.named_parameters()]
     for name, g, w in zip(names, got, want, strict=True):
@@ -322,18 +330,8 @@ def test_rollout_float32_close_to_float64():
         pilco.initial_mean.float(),
         pilco.initial_cov.float(),
     )
-    calls = {"n": 0}
-    real = fused_step._PilcoRollout.apply
-
-    def counted(*args):
-        calls["n"] += 1
-        return real(*args)
-
-    fused_step._PilcoRollout.apply = counted
-    try:
+    with _counting_rollouts() as calls:
         got = pilco32.expected_cost()
-    finally:
-        fused_step._PilcoRollout.apply = real
     assert calls["n"] == 1 and got.dtype == torch.float32
     _close(got.double(), want, "expected cost", rtol=1e-4)
 
@@ -374,16 +372,6 @@ def test_features_and_linear_controllers_keep_the_composed_path():
 
     pilco, _ = _problem()
     pilco.controller = LinearController(3, 1, max_action=1.0)
-    calls = {"n": 0}
-    real = fused_step._PilcoRollout.apply
-
-    def counted(*args):
-        calls["n"] += 1
-        return real(*args)
-
-    fused_step._PilcoRollout.apply = counted
-    try:
+    with _counting_rollouts() as calls:
         pilco.expected_cost()
-    finally:
-        fused_step._PilcoRollout.apply = real
     assert calls["n"] == 0
