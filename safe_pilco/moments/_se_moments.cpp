@@ -1099,10 +1099,6 @@ void register_se_moments(pybind11::module& m) {
         pybind11::call_guard<pybind11::gil_scoped_release>());
   m.def("se_moments_backward", &se_moments_backward, "SE moment matching, backward",
         pybind11::call_guard<pybind11::gil_scoped_release>());
-  m.def("pilco_step_forward", &pilco_step_forward, "One PILCO propagation step, forward",
-        pybind11::call_guard<pybind11::gil_scoped_release>());
-  m.def("pilco_step_backward", &pilco_step_backward, "One PILCO propagation step, backward",
-        pybind11::call_guard<pybind11::gil_scoped_release>());
   m.def("pilco_rollout_forward", &pilco_rollout_forward, "T PILCO propagation steps, forward",
         pybind11::call_guard<pybind11::gil_scoped_release>());
   m.def("pilco_rollout_backward", &pilco_rollout_backward,

@@ -1,12 +1,13 @@
-"""One PILCO propagation step as a single fused CPU operation (optional fast path).
+"""PILCO's propagation as a single fused CPU operation (optional fast path).
 
-:func:`fused_propagate_step` computes what :func:`safe_pilco.pilco.propagate_step` computes for a
-state without features, an RBF-network (SE-ARD) controller with ``sin``/``sat`` saturation or
-none, and an SE-ARD GP dynamics model — controller moment matching, squashing, the joint
-state-action Gaussian, the GP moment matching and the state update — in one C++ forward pass
-(``_se_moments.cpp``: ``pilco_step_forward``) with a hand-derived backward pass
-(``pilco_step_backward``). At ``n <= 300`` training points a composed torch step is mostly
-per-operation overhead (~500 operations forward and as many backward); this is one autograd node.
+:func:`fused_rollout` computes what ``T`` calls of :func:`safe_pilco.pilco.propagate_step`
+compute for a state without features, an RBF-network (SE-ARD) controller with ``sin``/``sat``
+saturation or none, and an SE-ARD GP dynamics model — per step controller moment matching,
+squashing, the joint state-action Gaussian, the GP moment matching and the state update — in one
+C++ forward pass (``_se_moments.cpp``: ``pilco_rollout_forward``) with a hand-derived backward
+pass through time (``pilco_rollout_backward``); :func:`fused_propagate_step` is its one-step case.
+At ``n <= 300`` training points a composed torch step is mostly per-operation overhead (~500
+operations forward and as many backward); this is one autograd node for the whole horizon.
 
 The composed path stays the reference (tests compare values and gradients) and the fallback:
 :func:`fused_propagate_step` returns ``None`` wherever the fused operation does not apply (not
@@ -31,102 +32,6 @@ from .se import SETerms
 USE_FUSED_STEP = True
 
 _SQUASH_CODES = {None: 0, "sin": 1, "sat": 2}
-
-
-def _needs(ctx) -> tuple[bool, bool, bool]:
-    """``(any gradient, controller gradients, model gradients)`` of a step or rollout whose
-    inputs are ``mean, cov, 4 controller terms, amplitude, 4 model terms, ...``."""
-    need = ctx.needs_input_grad
-    need_ctrl, need_model = any(need[2:6]), any(need[7:11])
-    return any(need[:2]) or need_ctrl or need_model, need_ctrl, need_model
-
-
-def _input_grads(ctx, grads: list[Tensor]) -> list[Tensor | None]:
-    """The backward's gradients for ``mean, cov, 4 controller terms, amplitude (none), 4 model
-    terms, inv_k (none)`` from the operation's ``[g_mean, g_cov, 4 controller, 4 model]``."""
-    need = ctx.needs_input_grad
-    g = [gr if need[i] else None for i, gr in enumerate(grads[:6])]
-    g_model = [gr if need[7 + i] else None for i, gr in enumerate(grads[6:])]
-    return [*g, None, *g_model, None]
-
-
-class _PilcoStep(torch.autograd.Function):
-    """``(m, S) -> (m', S')`` of one step; inputs flattened (see :func:`fused_propagate_step`).
-
-    Backward (steps of ``_se_moments.cpp`` in reverse): ``S' = sym(S + S_Δ + C + Cᵀ)`` with
-    ``C = Z[:D, :] C_Δ`` gives ``S̄_Δ = sym(S̄')``, ``C̄_Δ = Z[:D, :]ᵀ 2 sym(S̄')`` and
-    ``Z̄[:D, :] += 2 sym(S̄') C_Δᵀ``; the model's moment-matching backward gives ``z̄, Z̄``;
-    ``Z = [[S, S C_u], [·, S_u]]`` splits into ``S̄``, ``(S C_u)‾`` and ``S̄_u``;
-    ``C_u = C̃ diag(g)`` with ``g = E[squash'(ũ)]``; the squashing backward gives ``ū, Ū`` of the
-    pre-squash action; the controller's moment-matching backward gives ``m̄, S̄`` and the
-    controller's parameter gradients.
-    """
-
-    @staticmethod
-    def forward(  # type: ignore[override]
-        ctx, mean, cov, cX, cil, clsf, cbeta, amp, gX, gil, glsf, gbeta, inv_k, squash_code
-    ):
-        need_grad, need_ctrl, need_model = _needs(ctx)
-        out = _fused.call_op(
-            "pilco_step_forward",
-            mean,
-            cov,
-            cX,
-            cil,
-            clsf,
-            cbeta,
-            amp,
-            squash_code,
-            gX,
-            gil,
-            glsf,
-            gbeta,
-            mean.new_empty(0) if inv_k is None else inv_k,
-            need_grad,
-            need_ctrl,
-            need_model,
-        )
-        m_next, s_next, bad = out[:3]
-        if need_grad:
-            ctx.save_for_backward(
-                mean, cov, cX, cil, clsf, cbeta, amp, gX, gil, glsf, gbeta, *out[3:]
-            )
-        ctx.squash_code, ctx.latent = squash_code, inv_k is not None
-        ctx.need_ctrl, ctx.need_model = need_ctrl, need_model
-        ctx.mark_non_differentiable(bad)
-        return m_next, s_next, bad
-
-    @staticmethod
-    @torch.autograd.function.once_differentiable
-    def backward(ctx, g_mean, g_cov, _g_bad):  # type: ignore[override]
-        saved = ctx.saved_tensors
-        mean, cov, cX, cil, clsf, cbeta, amp, gX, gil, glsf, gbeta = saved[:11]
-        if g_mean is None:
-            g_mean = torch.zeros_like(mean)
-        if g_cov is None:
-            g_cov = torch.zeros_like(cov)
-        grads = _fused.call_op(
-            "pilco_step_backward",
-            mean,
-            cov,
-            cX,
-            cil,
-            clsf,
-            cbeta,
-            amp,
-            ctx.squash_code,
-            gX,
-            gil,
-            glsf,
-            gbeta,
-            ctx.latent,
-            list(saved[11:]),
-            g_mean,
-            g_cov,
-            ctx.need_ctrl,
-            ctx.need_model,
-        )
-        return (*_input_grads(ctx, grads), None)  # squash_code
 
 
 def _flatten(
@@ -214,19 +119,28 @@ def fused_propagate_step(
         true where ``S'`` has no Cholesky factor (the caller applies
         :func:`~safe_pilco.pilco.psd_guard`).
     """
-    flat = _flatten(mean, cov, controller_terms, amplitude, squash, model_terms)
-    if flat is None:
+    out = fused_rollout(mean, cov, controller_terms, amplitude, squash, model_terms, 1)
+    if out is None:
         return None
-    lead, args = flat
-    D = mean.shape[-1]
-    m_next, s_next, bad = _PilcoStep.apply(*args, _SQUASH_CODES[squash])
-    return m_next.reshape(*lead, D), s_next.reshape(*lead, D, D), bad.reshape(lead).bool()
+    means, covs, bad = out
+    return means[..., 1, :], covs[..., 1, :, :], bad[..., 0]
 
 
 class _PilcoRollout(torch.autograd.Function):
-    """``(m_0, S_0) -> (m_t, S_t)_{t=0..T}``: :class:`_PilcoStep` ``T`` times in one C++ call, with
-    the backward pass through time in one call (the per-step saved tensors stay in C++ and are
-    released step by step). Inputs as :class:`_PilcoStep`'s, plus the horizon."""
+    """``(m_0, S_0) -> (m_t, S_t)_{t=0..T}`` in one C++ call, with the backward pass through time
+    in one call (the per-step saved tensors stay in C++, held by this node until the graph is
+    freed). Inputs flattened (see :func:`_flatten`): ``mean, cov``, 4 controller terms, the
+    amplitude, 4 model terms, ``inv_k``, the squashing code and the horizon.
+
+    Backward of a step (``_se_moments.cpp``'s steps in reverse): ``S' = sym(S + S_Δ + C + Cᵀ)``
+    with ``C = Z[:D, :] C_Δ`` gives ``S̄_Δ = sym(S̄')``, ``C̄_Δ = Z[:D, :]ᵀ 2 sym(S̄')`` and
+    ``Z̄[:D, :] += 2 sym(S̄') C_Δᵀ``; the model's moment-matching backward gives ``z̄, Z̄``;
+    ``Z = [[S, S C_u], [·, S_u]]`` splits into ``S̄``, ``(S C_u)‾`` and ``S̄_u``;
+    ``C_u = C̃ diag(g)`` with ``g = E[squash'(ũ)]``; the squashing backward gives ``ū, Ū`` of the
+    pre-squash action; the controller's moment-matching backward gives ``m̄, S̄`` and the
+    controller's parameter gradients. Through time, ``m̄_{t-1}, S̄_{t-1}`` are those plus the
+    gradients of ``m_{t-1}, S_{t-1}`` themselves.
+    """
 
     @staticmethod
     def forward(  # type: ignore[override]
@@ -246,7 +160,9 @@ class _PilcoRollout(torch.autograd.Function):
         squash_code,
         horizon,
     ):
-        need_grad, need_ctrl, need_model = _needs(ctx)
+        need = ctx.needs_input_grad
+        need_ctrl, need_model = any(need[2:6]), any(need[7:11])
+        need_grad = any(need[:2]) or need_ctrl or need_model
         means, covs, bad, state = _fused.call_op(
             "pilco_rollout_forward",
             mean,
@@ -297,7 +213,11 @@ class _PilcoRollout(torch.autograd.Function):
             ctx.need_ctrl,
             ctx.need_model,
         )
-        return (*_input_grads(ctx, grads), None, None)  # squash_code, horizon
+        need = ctx.needs_input_grad
+        g = [gr if need[i] else None for i, gr in enumerate(grads[:6])]
+        g_model = [gr if need[7 + i] else None for i, gr in enumerate(grads[6:])]
+        # no gradient for the amplitude, inv_k, the squashing code and the horizon
+        return (*g, None, *g_model, None, None, None)
 
 
 def fused_rollout(
