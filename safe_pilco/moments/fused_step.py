@@ -18,8 +18,6 @@ batched GP).
 
 from __future__ import annotations
 
-import math
-
 import torch
 from torch import Tensor
 
@@ -57,40 +55,15 @@ def _flatten(
     if not _fused.supports(mean, cov, *ctrl_tensors, *model_tensors, g.inv_k, amplitude):
         return None
     D, F = mean.shape[-1], c.inv_lengthscales.shape[-2]
-    N = c.inputs.shape[-2]
     if g.inputs.shape[-1] != D + F or c.inputs.shape[-1] != D or not _fused.fused_available():
         return None
-    term_lead = torch.broadcast_shapes(
-        c.inputs.shape[:-2],
-        c.inv_lengthscales.shape[:-2],
-        c.log_signal_variance.shape[:-1],
-        c.beta.shape[:-2],
-    )
-    lead = torch.broadcast_shapes(mean.shape[:-1], cov.shape[:-2], term_lead)
-    L = math.prod(lead)
-    if math.prod(term_lead) == 1:
-        ctrl = (
-            c.inputs.reshape(1, N, D),
-            c.inv_lengthscales.reshape(1, F, D),
-            c.log_signal_variance.reshape(1, F),
-            c.beta.reshape(1, F, N),
-        )
-    else:  # a batch of controllers
-        ctrl = (
-            c.inputs.expand(*lead, N, D).reshape(L, N, D),
-            c.inv_lengthscales.expand(*lead, F, D).reshape(L, F, D),
-            c.log_signal_variance.expand(*lead, F).reshape(L, F),
-            c.beta.expand(*lead, F, N).reshape(L, F, N),
-        )
+    lead, flat = _se.flatten_batch(mean, cov, c)
     model = (g.inputs[None], g.inv_lengthscales[None], g.log_signal_variance[None], g.beta[None])
-    state = (mean.expand(*lead, D).reshape(L, D), cov.expand(*lead, D, D).reshape(L, D, D))
-    args: list[Tensor | None] = [
-        t if t.is_contiguous() else t.contiguous() for t in (*state, *ctrl)
-    ]
+    args: list[Tensor | None] = list(flat)
     args.append(mean.new_empty(0) if amplitude is None else amplitude.contiguous())
     args += [t if t.is_contiguous() else t.contiguous() for t in model]
     args.append(None if g.inv_k is None else g.inv_k.detach())
-    return tuple(lead), args
+    return lead, args
 
 
 def fused_propagate_step(

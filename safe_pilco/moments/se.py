@@ -506,6 +506,44 @@ class _SEMoments(torch.autograd.Function):
         return (*(g if need[i] else None for i, g in enumerate(grads)), None)
 
 
+def flatten_batch(
+    mean: Tensor, cov: Tensor, terms: SETerms
+) -> tuple[tuple[int, ...], list[Tensor]]:
+    """Inputs and GP terms with their batch dims broadcast and flattened to one, for the fused
+    operations: the batch shape ``lead`` and, contiguous, ``mean: (L, E)``, ``cov: (L, E, E)``,
+    ``inputs: (Lt, n, E)``, ``inv_lengthscales: (Lt, D, E)``, ``log_signal_variance: (Lt, D)``,
+    ``beta: (Lt, D, n)`` with ``L = prod(lead)`` and ``Lt = 1`` (one GP shared by all inputs) or
+    ``L`` (one per input: a batch of controllers). ``terms.inv_k`` is not touched."""
+    X, inv_ell, log_sf2, beta = (
+        terms.inputs,
+        terms.inv_lengthscales,
+        terms.log_signal_variance,
+        terms.beta,
+    )
+    E, D, n = mean.shape[-1], inv_ell.shape[-2], X.shape[-2]
+    term_lead = torch.broadcast_shapes(
+        X.shape[:-2], inv_ell.shape[:-2], log_sf2.shape[:-1], beta.shape[:-2]
+    )
+    lead = torch.broadcast_shapes(mean.shape[:-1], cov.shape[:-2], term_lead)
+    L = math.prod(lead)
+    if math.prod(term_lead) == 1:
+        gp = (
+            X.reshape(1, n, E),
+            inv_ell.reshape(1, D, E),
+            log_sf2.reshape(1, D),
+            beta.reshape(1, D, n),
+        )
+    else:
+        gp = (
+            X.expand(*lead, n, E).reshape(L, n, E),
+            inv_ell.expand(*lead, D, E).reshape(L, D, E),
+            log_sf2.expand(*lead, D).reshape(L, D),
+            beta.expand(*lead, D, n).reshape(L, D, n),
+        )
+    state = (mean.expand(*lead, E).reshape(L, E), cov.expand(*lead, E, E).reshape(L, E, E))
+    return tuple(lead), [t if t.is_contiguous() else t.contiguous() for t in (*state, *gp)]
+
+
 def _fused_se_moments(
     mean: Tensor, cov: Tensor, terms: SETerms
 ) -> tuple[Tensor, Tensor, Tensor] | None:
@@ -524,29 +562,8 @@ def _fused_se_moments(
         return None
     if not _fused.fused_available():
         return None
-    E, D, n = mean.shape[-1], inv_ell.shape[-2], X.shape[-2]
-    term_lead = torch.broadcast_shapes(
-        X.shape[:-2], inv_ell.shape[:-2], log_sf2.shape[:-1], beta.shape[:-2]
-    )
-    lead = torch.broadcast_shapes(mean.shape[:-1], cov.shape[:-2], term_lead)
-    L = math.prod(lead)
-    m2 = mean.expand(*lead, E).reshape(L, E)
-    c2 = cov.expand(*lead, E, E).reshape(L, E, E)
-    if len(term_lead) == 0 or math.prod(term_lead) == 1:
-        shared = (
-            X.reshape(1, n, E),
-            inv_ell.reshape(1, D, E),
-            log_sf2.reshape(1, D),
-            beta.reshape(1, D, n),
-        )
-    else:  # one GP per input (a batch of controllers)
-        shared = (
-            X.expand(*lead, n, E).reshape(L, n, E),
-            inv_ell.expand(*lead, D, E).reshape(L, D, E),
-            log_sf2.expand(*lead, D).reshape(L, D),
-            beta.expand(*lead, D, n).reshape(L, D, n),
-        )
-    args = [t if t.is_contiguous() else t.contiguous() for t in (m2, c2, *shared)]
+    lead, args = flatten_batch(mean, cov, terms)
+    E, D = mean.shape[-1], inv_ell.shape[-2]
     mean_f, cov_f, factor = _SEMoments.apply(*args, inv_k if inv_k is None else inv_k.detach())
     return (
         mean_f.reshape(*lead, D),
