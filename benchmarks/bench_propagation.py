@@ -10,8 +10,12 @@ C++ operation (``safe_pilco/moments/_se_moments.cpp``) around that kernel
 ones measured on this kind of machine (issue 2).
 
     python benchmarks/bench_propagation.py [--sizes 100 300 1000] [--paths torch kernel fused]
-        [--models exact sparse-300] [--horizons 20 40 80] [--repeats 5] [--threads 2]
-        [--out FILE]
+        [--isas auto default avx512] [--models exact sparse-300] [--horizons 20 40 80]
+        [--repeats 5] [--threads 2] [--out FILE]
+
+``--isas`` times the C++ paths with each row pass of the ``(n, n)`` kernel: ``auto`` (the
+library's choice: AVX-512 where the CPU has it), ``default`` (the build's AVX2 or baseline pass)
+or ``avx512``; the ``isa`` column says which one ran.
 
 ``--models sparse-M`` times the FITC sparse GP (:class:`~safe_pilco.models.SparseMGPR`) with
 ``M`` inducing inputs drawn from the data (sizes below ``M`` are skipped); ``factorise_s`` in the
@@ -36,7 +40,13 @@ REFERENCE_TF = {100: (0.28, 0.9), 300: (1.5, 2.1), 1000: (22.8, 14.3)}
 
 
 def measure(
-    n: int, repeats: int, threads: int, horizon: int, path: str, model_kind: str = "exact"
+    n: int,
+    repeats: int,
+    threads: int,
+    horizon: int,
+    path: str,
+    model_kind: str = "exact",
+    isa: str = "auto",
 ) -> dict[str, float | int | str]:
     import torch
 
@@ -44,15 +54,18 @@ def measure(
     import safe_pilco.moments.se as se
     from safe_pilco import MGPR, PILCO, RBFController, SaturatingCost
     from safe_pilco.models import SparseMGPR
-    from safe_pilco.moments.fused import fused_available
+    from safe_pilco.moments.fused import fused_available, set_kernel_isa
 
     torch.set_num_threads(threads)
     # torch: no C++ at all; kernel: only the (n, n) pass in C++ (the default of sessions 1-2);
     # fused: the whole rollout as one C++ operation with a hand-derived backward.
     se.USE_FUSED = path in ("kernel", "fused")
     se.USE_FUSED_MOMENTS = fused_step.USE_FUSED_STEP = path == "fused"
-    if path != "torch" and not fused_available():
-        raise SystemExit("the fused kernel is not available on this machine")
+    isa_used = "-"
+    if path != "torch":
+        if not fused_available():
+            raise SystemExit("the fused kernel is not available on this machine")
+        isa_used = set_kernel_isa(isa)
     gen = torch.Generator().manual_seed(0)
     D, F = 4, 1
     X = torch.randn(n, D + F, generator=gen, dtype=torch.float64)
@@ -92,6 +105,7 @@ def measure(
         "model": model_kind,
         "horizon": horizon,
         "path": path,
+        "isa": isa_used,
         "factorise_s": t_factor,
         "median_s": times[len(times) // 2],
         "min_s": times[0],
@@ -118,6 +132,14 @@ def main() -> None:
         help="implementations to time (default: all three)",
     )
     parser.add_argument(
+        "--isas",
+        nargs="+",
+        default=["auto"],
+        choices=["auto", "default", "avx512"],
+        help="row passes of the C++ kernel to time: auto (AVX-512 where the CPU has it), "
+        "default (the build's AVX2 or baseline pass), avx512 (default: auto)",
+    )
+    parser.add_argument(
         "--models",
         nargs="+",
         default=["exact"],
@@ -129,9 +151,12 @@ def main() -> None:
     parser.add_argument("--worker", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--path", default="torch", help=argparse.SUPPRESS)
     parser.add_argument("--model", default="exact", help=argparse.SUPPRESS)
+    parser.add_argument("--isa", default="auto", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker is not None:
-        row = measure(args.worker, args.repeats, args.threads, args.horizon, args.path, args.model)
+        row = measure(
+            args.worker, args.repeats, args.threads, args.horizon, args.path, args.model, args.isa
+        )
         print(json.dumps(row))
         return
     for kind in args.models:
@@ -144,16 +169,17 @@ def main() -> None:
                 if kind != "exact" and int(kind[7:]) > n:
                     continue
                 for path in args.paths:
-                    cmd = [sys.executable, __file__, "--worker", str(n), "--path", path]
-                    cmd += ["--repeats", str(args.repeats), "--threads", str(args.threads)]
-                    cmd += ["--horizon", str(horizon), "--model", kind]
-                    out = subprocess.run(cmd, check=True, capture_output=True, text=True)
-                    rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
+                    for isa in args.isas if path != "torch" else ["auto"]:
+                        cmd = [sys.executable, __file__, "--worker", str(n), "--path", path]
+                        cmd += ["--repeats", str(args.repeats), "--threads", str(args.threads)]
+                        cmd += ["--horizon", str(horizon), "--model", kind, "--isa", isa]
+                        out = subprocess.run(cmd, check=True, capture_output=True, text=True)
+                        rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
     import torch
 
     print(f"expected_cost() + backward, D=4, F=1, RBF 50, float64, {args.threads} threads")
     print(
-        f"{'model':>10} {'T':>4} {'n':>6} {'kernel':>7} {'median s':>9} {'min s':>7} "
+        f"{'model':>10} {'T':>4} {'n':>6} {'kernel':>7} {'isa':>8} {'median s':>9} {'min s':>7} "
         f"{'peak GiB':>9} {'TF s':>6} {'speed-up':>9}"
     )
     for row in rows:
@@ -162,6 +188,7 @@ def main() -> None:
         ref_s = f"{ref[0]:.2f}" if ref else "-"
         print(
             f"{row['model']:>10} {row['horizon']:>4} {row['n']:>6} {row['path']:>7} "
+            f"{row.get('isa', '-'):>8} "
             f"{row['median_s']:>9.3f} {row['min_s']:>7.3f} {row['peak_rss_gib']:>9.2f} "
             f"{ref_s:>6} {ratio:>9}"
         )

@@ -70,8 +70,10 @@ def plot_scaling(
     exact_rows = [r for r in _rows(exact) if r.get("model", "exact") == "exact"]
     for path_name in ("fused", "kernel", "torch"):
         rows = [r for r in exact_rows if r["path"] == path_name and r["horizon"] == 40]
-        if rows:
-            add(LABELS[path_name], rows, "n")
+        isas = sorted({r.get("isa", "-") for r in rows})
+        for isa in isas:  # one curve per row pass of the kernel when several were timed
+            label = LABELS[path_name] + (f", {isa}" if len(isas) > 1 else "")
+            add(label, [r for r in rows if r.get("isa", "-") == isa], "n")
     for model in sorted({r["model"] for r in _rows(sparse) if r["model"].startswith("sparse-")}):
         add(
             f"sparse FITC, M = {model.split('-')[1]}",

@@ -90,3 +90,20 @@ def test_scaling_figure_without_results_says_what_it_looked_for(plot_scaling, tm
     bad = tmp_path / "bad.json"
     bad.write_text("[1, 2]")
     assert plot_scaling["main"](["--exact", str(bad), "--out", str(tmp_path / "x.png")]) == 1
+
+
+def test_scaling_figure_splits_a_path_by_row_pass_only_when_several_were_timed(
+    plot_scaling, tmp_path
+):
+    rows = [
+        {**_row(100, s=0.1), "isa": "avx512"},
+        {**_row(300, s=0.2), "isa": "avx512"},
+        {**_row(100, s=0.3), "isa": "avx2"},
+        {**_row(100, path="kernel", s=0.4), "isa": "avx512"},
+    ]
+    _fig, data = plot_scaling["plot_scaling"](_write(tmp_path / "p.json", rows), None, None)
+    curves = data["curves"]
+    assert curves["exact, fused rollout (default), avx512"][1] == [0.1, 0.2]
+    assert curves["exact, fused rollout (default), avx2"][1] == [0.3]
+    assert curves["exact, (n, n) kernel only"][1] == [0.4]  # one row pass: no suffix
+    assert "exact, fused rollout (default)" not in curves

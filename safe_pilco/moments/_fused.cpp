@@ -23,18 +23,34 @@
 // -fno-signed-zeros -ffp-contract=fast (vectorised reductions and libmvec exp; no -ffast-math,
 // which would assume finite values and, linked into a shared library by gcc < 13, set
 // flush-to-zero for the whole process), plus -mavx2 -mfma when the CPU has them, which selects
-// the kernel's own float64 exp (exp4 below). The summation order differs from the torch path's,
-// so results agree to rounding (~1e-15 relative), not bit for bit, and depend on the thread count.
+// the kernel's own float64 exp (exp4 in _fused_rows.h).
+//
+// Row passes: the row pass (_fused_rows.h) is compiled twice, once with the build's flags and
+// once for AVX-512 (#pragma GCC target; 512-bit loops and the table-driven exp8), and the
+// AVX-512 copy runs where the CPU and OS support it (kernel_isa / set_kernel_isa below; about 2x
+// faster per entry of Q on the 2-core Xeon this was written on). The summation order differs
+// from the torch path's and between the passes, so results agree to rounding (~1e-15 relative),
+// not bit for bit, and depend on the thread count.
 
 #include <torch/extension.h>
 
 #include <ATen/Parallel.h>
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <cstdint>
+#include <string>
 #include <tuple>
 #include <vector>
+
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__) && \
+    !defined(SAFE_PILCO_NO_AVX512)
+// gcc compiles an AVX-512 copy of the row pass whatever the build's flags (#pragma GCC target);
+// it runs only where the CPU and OS support it.
+#include <immintrin.h>
+#define SAFE_PILCO_HAVE_AVX512 1
+#endif
 
 #if defined(__AVX2__) && defined(__FMA__)
 #include <immintrin.h>
@@ -85,218 +101,54 @@ struct ColumnAcc {
   scalar_t* jvt;  // (k, m) sum_i G[i, j] U[i, :] (transposed)
 };
 
-#ifdef SAFE_PILCO_AVX2_EXP
-// exp of 4 doubles, within 1 ulp of glibc's exp (and ~20% faster than libmvec's here, for the
-// short dependency chains). x = k ln2 + r, |r| <= ln2/2, with k rounded by the "magic number"
-// 1.5 2^52 (the integer k then sits in the low mantissa bits); exp(r) = 1 + r + r^2 q(r), q of
-// degree 11 (Taylor, error < 2e-18) in Estrin's scheme; 2^k added to the exponent bits. Inputs
-// with |x| > 708 or NaN (results subnormal, 0 or inf) take a slow path that scales by two
-// factors 2^(k/2) 2^(k - k/2).
-inline __m256d exp_r_poly(__m256d r) {  // exp(r) for |r| <= ln2/2 (or a little more)
-#define SP_C(v) _mm256_set1_pd(v)
-  const __m256d r2 = _mm256_mul_pd(r, r), r4 = _mm256_mul_pd(r2, r2), r8 = _mm256_mul_pd(r4, r4);
-  const __m256d a1 = _mm256_fmadd_pd(r, SP_C(1.0 / 6), SP_C(0.5));
-  const __m256d a2 = _mm256_fmadd_pd(r, SP_C(1.0 / 120), SP_C(1.0 / 24));
-  const __m256d a3 = _mm256_fmadd_pd(r, SP_C(1.0 / 5040), SP_C(1.0 / 720));
-  const __m256d a4 = _mm256_fmadd_pd(r, SP_C(1.0 / 362880), SP_C(1.0 / 40320));
-  const __m256d a5 = _mm256_fmadd_pd(r, SP_C(1.0 / 39916800), SP_C(1.0 / 3628800));
-  const __m256d a6 = _mm256_fmadd_pd(r, SP_C(1.0 / 6227020800.0), SP_C(1.0 / 479001600));
-  const __m256d b1 = _mm256_fmadd_pd(a2, r2, a1), b2 = _mm256_fmadd_pd(a4, r2, a3);
-  const __m256d b3 = _mm256_fmadd_pd(a6, r2, a5);
-  const __m256d q = _mm256_fmadd_pd(b3, r8, _mm256_fmadd_pd(b2, r4, b1));
-  return _mm256_add_pd(_mm256_fmadd_pd(q, r2, r), SP_C(1.0));
-#undef SP_C
-}
-
-inline __m256d exp4(__m256d x) {
-  const __m256d log2e = _mm256_set1_pd(1.4426950408889634);
-  const __m256d ln2_hi = _mm256_set1_pd(6.93147180369123816490e-01);
-  const __m256d ln2_lo = _mm256_set1_pd(1.90821492927058770002e-10);
-  const __m256d magic = _mm256_set1_pd(6755399441055744.0);  // 1.5 * 2^52
-  const __m256d absx = _mm256_andnot_pd(_mm256_set1_pd(-0.0), x);
-  const __m256d slow = _mm256_cmp_pd(absx, _mm256_set1_pd(708.0), _CMP_NLE_UQ);  // or NaN
-  if (__builtin_expect(_mm256_movemask_pd(slow) == 0, 1)) {
-    __m256d kb = _mm256_fmadd_pd(x, log2e, magic);
-    __asm__("" : "+x"(kb));  // keep (x log2e + magic) - magic from being folded away
-    const __m256d kd = _mm256_sub_pd(kb, magic);
-    const __m256d r = _mm256_fnmadd_pd(kd, ln2_lo, _mm256_fnmadd_pd(kd, ln2_hi, x));
-    const __m256i scale = _mm256_slli_epi64(_mm256_castpd_si256(kb), 52);
-    return _mm256_castsi256_pd(_mm256_add_epi64(_mm256_castpd_si256(exp_r_poly(r)), scale));
-  }
-  const __m256d xc =
-      _mm256_min_pd(_mm256_set1_pd(710.0), _mm256_max_pd(_mm256_set1_pd(-746.0), x));
-  const __m256d kd = _mm256_round_pd(_mm256_mul_pd(xc, log2e),
-                                     _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
-  const __m256d r = _mm256_fnmadd_pd(kd, ln2_lo, _mm256_fnmadd_pd(kd, ln2_hi, xc));
-  const __m128i k = _mm256_cvtpd_epi32(kd);
-  const __m128i k1 = _mm_srai_epi32(k, 1), k2 = _mm_sub_epi32(k, k1);
-  const __m256i bias = _mm256_set1_epi64x(1023);
-  const __m256d f1 = _mm256_castsi256_pd(
-      _mm256_slli_epi64(_mm256_add_epi64(_mm256_cvtepi32_epi64(k1), bias), 52));
-  const __m256d f2 = _mm256_castsi256_pd(
-      _mm256_slli_epi64(_mm256_add_epi64(_mm256_cvtepi32_epi64(k2), bias), 52));
-  __m256d half = _mm256_mul_pd(exp_r_poly(r), f1);
-  __asm__("" : "+x"(half));  // no reassociation into p (f1 f2): f1 f2 itself may under/overflow
-  const __m256d res = _mm256_mul_pd(half, f2);
-  return _mm256_blendv_pd(res, x, _mm256_cmp_pd(x, x, _CMP_UNORD_Q));  // NaN stays NaN
-}
-#endif
-
-// e[j] = exp(e[j]) for j < len; e has room for a multiple of 4 entries past len.
-template <typename scalar_t>
-inline void exp_inplace(scalar_t* __restrict e, int64_t len) {
-  for (int64_t j = 0; j < len; ++j) e[j] = std::exp(e[j]);
-}
-
-#ifdef SAFE_PILCO_AVX2_EXP
-template <>
-inline void exp_inplace<double>(double* __restrict e, int64_t len) {
-  for (int64_t j = 0; j < len; j += 4) _mm256_store_pd(e + j, exp4(_mm256_load_pd(e + j)));
-}
-#endif
-
-// sum_{j < len} f(j) with kLanes independent partial sums: the loop vectorises and no single
-// accumulator serialises it on the add latency.
-template <typename scalar_t, typename F>
-inline scalar_t lane_sum(int64_t len, F&& f) {
-  scalar_t part[kLanes] = {};
-  int64_t j = 0;
-  for (; j + kLanes <= len; j += kLanes) {
-    for (int q = 0; q < kLanes; ++q) part[q] += f(j + q);
-  }
-  scalar_t total = 0;
-  for (; j < len; ++j) total += f(j);
-  for (int q = 0; q < kLanes; ++q) total += part[q];
-  return total;
-}
-
-// Rows [r0, r1) of one pair; returns their contribution to y. The rows are taken kRows at a
-// time, and each column chunk is swept by all rows of the block before the next chunk, so the
-// chunk's V^T, s, beta_b and column accumulators are reused from L1. K > 0: k known at compile
-// time (register accumulation over k); K == 0: any k.
-template <typename scalar_t, int K>
-scalar_t process_rows(const PairData<scalar_t>& d, const ColumnAcc<scalar_t>& acc, int64_t k,
-                      int64_t m, int64_t r0, int64_t r1) {
-  alignas(64) scalar_t e[kChunk] = {};  // kChunk is a multiple of the vector width
-  alignas(64) scalar_t g[kChunk];
-  const int64_t kk = K > 0 ? K : k;
-  const scalar_t* __restrict vt = d.vt;
-  std::vector<scalar_t> ju(kRows * std::max<int64_t>(kk, 1));
-  scalar_t y = 0;
-  for (int64_t ib = r0; ib < r1; ib += kRows) {
-    const int64_t nr = std::min<int64_t>(kRows, r1 - ib);
-    std::fill(ju.begin(), ju.end(), scalar_t(0));
-    scalar_t jba[kRows] = {};
-    for (int64_t j0 = 0; j0 < m; j0 += kChunk) {
-      const int64_t len = std::min(kChunk, m - j0);
-      const scalar_t* __restrict sj = d.s + j0;
-      const scalar_t* __restrict bbj = d.bb + j0;
-      const scalar_t* __restrict vtj = vt + j0;
-      for (int64_t r = 0; r < nr; ++r) {
-        const int64_t i = ib + r;
-        const scalar_t* __restrict ui = d.u + i * kk;
-        const scalar_t bai = d.ba[i];
-        // Exponent U[i] . V[j] + s[j], then Q[i, j] = exp of it.
-        if constexpr (K > 0) {
-          scalar_t uc[K];
-          for (int c = 0; c < K; ++c) uc[c] = ui[c];
-          for (int64_t j = 0; j < len; ++j) {
-            scalar_t a = sj[j];
-#pragma GCC unroll 16
-            for (int c = 0; c < K; ++c) a += uc[c] * vtj[c * m + j];
-            e[j] = a;
-          }
-        } else {
-          for (int64_t j = 0; j < len; ++j) e[j] = sj[j];
-          for (int64_t c = 0; c < kk; ++c) {
-            const scalar_t u = ui[c];
-            const scalar_t* __restrict v = vtj + c * m;
-            for (int64_t j = 0; j < len; ++j) e[j] += u * v[j];
-          }
-        }
-        exp_inplace(e, len);
-        // G = (beta_a beta_b - M) o Q, its row sum and (Q beta_b)[i].
-        if (d.M) {
-          const scalar_t* __restrict mj = d.M + i * m + j0;
-          y += lane_sum<scalar_t>(len, [&](int64_t j) {
-            const scalar_t gj = (bai * bbj[j] - mj[j]) * e[j];
-            g[j] = gj;
-            return gj;
-          });
-        } else {
-          y += lane_sum<scalar_t>(len, [&](int64_t j) {
-            const scalar_t gj = bai * bbj[j] * e[j];
-            g[j] = gj;
-            return gj;
-          });
-        }
-        if (d.jac_ba) jba[r] += lane_sum<scalar_t>(len, [&](int64_t j) { return e[j] * bbj[j]; });
-        if (acc.qtb) {
-          scalar_t* __restrict q = acc.qtb + j0;
-          for (int64_t j = 0; j < len; ++j) q[j] += bai * e[j];
-        }
-        if (acc.col) {
-          scalar_t* __restrict cs = acc.col + j0;
-          for (int64_t j = 0; j < len; ++j) cs[j] += g[j];
-        }
-        if (d.jac_u) {
-          scalar_t* jur = ju.data() + r * kk;
-          if constexpr (K > 0) {
-            scalar_t a[K] = {};
-            for (int64_t j = 0; j < len; ++j) {
-              const scalar_t gj = g[j];
-#pragma GCC unroll 16
-              for (int c = 0; c < K; ++c) a[c] += gj * vtj[c * m + j];
-            }
-            for (int c = 0; c < K; ++c) jur[c] += a[c];
-          } else {
-            for (int64_t c = 0; c < kk; ++c) {
-              const scalar_t* __restrict v = vtj + c * m;
-              jur[c] += lane_sum<scalar_t>(len, [&](int64_t j) { return g[j] * v[j]; });
-            }
-          }
-        }
-        if (acc.jvt) {
-          for (int64_t c = 0; c < kk; ++c) {
-            const scalar_t u = ui[c];
-            scalar_t* __restrict jv = acc.jvt + c * m + j0;
-            for (int64_t j = 0; j < len; ++j) jv[j] += g[j] * u;
-          }
-        }
-      }
-    }
-    for (int64_t r = 0; r < nr; ++r) {
-      const int64_t i = ib + r;
-      if (d.jac_u) {
-        for (int64_t c = 0; c < kk; ++c) d.jac_u[i * kk + c] = ju[r * kk + c];
-      }
-      if (d.jac_ba) d.jac_ba[i] = jba[r];
-    }
-  }
-  return y;
-}
-
 template <typename scalar_t>
 using RowFn = scalar_t (*)(const PairData<scalar_t>&, const ColumnAcc<scalar_t>&, int64_t,
                            int64_t, int64_t, int64_t);
 
+// The row pass, with the build's flags...
+namespace rows_default {
+#define SP_ROWS_AVX512 0
+#include "_fused_rows.h"
+#undef SP_ROWS_AVX512
+}  // namespace rows_default
+
+#ifdef SAFE_PILCO_HAVE_AVX512
+// ... and for AVX-512 (selected at run time, see use_avx512).
+#pragma GCC push_options
+#pragma GCC target("avx2,fma,avx512f,avx512dq,avx512vl,avx512bw,prefer-vector-width=512")
+namespace rows_avx512 {
+#define SP_ROWS_AVX512 1
+#include "_fused_rows.h"
+#undef SP_ROWS_AVX512
+}  // namespace rows_avx512
+#pragma GCC pop_options
+#endif
+
+// Which row pass runs: "auto" (AVX-512 where the CPU has it), "default" (the build's flags) or
+// "avx512" (refused where the CPU lacks it); set_kernel_isa switches it for tests and benchmarks.
+std::atomic<int> g_isa_request{0};  // 0 auto, 1 default, 2 avx512
+
+bool cpu_has_avx512() {
+#ifdef SAFE_PILCO_HAVE_AVX512
+  // libgcc's check covers the OS's saving of the AVX-512 registers (XCR0) as well as CPUID.
+  static const bool has = __builtin_cpu_supports("avx512f") &&
+                          __builtin_cpu_supports("avx512dq") &&
+                          __builtin_cpu_supports("avx512vl") && __builtin_cpu_supports("avx512bw");
+  return has;
+#else
+  return false;
+#endif
+}
+
+bool use_avx512() { return g_isa_request.load() != 1 && cpu_has_avx512(); }
+
 template <typename scalar_t>
-RowFn<scalar_t> select_row_fn(int64_t k) {
-  switch (k) {
-    case 1: return &process_rows<scalar_t, 1>;
-    case 2: return &process_rows<scalar_t, 2>;
-    case 3: return &process_rows<scalar_t, 3>;
-    case 4: return &process_rows<scalar_t, 4>;
-    case 5: return &process_rows<scalar_t, 5>;
-    case 6: return &process_rows<scalar_t, 6>;
-    case 7: return &process_rows<scalar_t, 7>;
-    case 8: return &process_rows<scalar_t, 8>;
-    case 9: return &process_rows<scalar_t, 9>;
-    case 10: return &process_rows<scalar_t, 10>;
-    case 11: return &process_rows<scalar_t, 11>;
-    case 12: return &process_rows<scalar_t, 12>;
-    default: return &process_rows<scalar_t, 0>;
-  }
+RowFn<scalar_t> avx512_row_fn(int64_t k) {
+#ifdef SAFE_PILCO_HAVE_AVX512
+  return rows_avx512::select_row_fn<scalar_t>(k);
+#else
+  return rows_default::select_row_fn<scalar_t>(k);
+#endif
 }
 
 template <typename scalar_t>
@@ -327,7 +179,8 @@ void run_kernel(const at::Tensor& U, const at::Tensor& Vt, const at::Tensor& s,
   scalar_t* pcol = need_s ? col_sum.data_ptr<scalar_t>() : nullptr;
   scalar_t* pjba = need_ba ? jac_ba.data_ptr<scalar_t>() : nullptr;
   scalar_t* pqtb = need_bb ? qtb.data_ptr<scalar_t>() : nullptr;
-  const RowFn<scalar_t> row_fn = select_row_fn<scalar_t>(k);
+  const RowFn<scalar_t> row_fn = use_avx512() ? avx512_row_fn<scalar_t>(k)
+                                               : rows_default::select_row_fn<scalar_t>(k);
 
   // One contiguous range of rows per thread (at least ~32k entries of Q each, so that a small
   // problem does not pay for waking threads); at most two cut pairs (first, last) per range.
@@ -456,12 +309,41 @@ exp_bilinear_forward(const at::Tensor& U_in, const at::Tensor& V_in, const at::T
   return {y, or_empty(jac_u), jac_v, or_empty(col_sum), or_empty(jac_ba), or_empty(qtb)};
 }
 
+// The row pass in use: "avx512" or the build's ("avx2" or "baseline").
+std::string kernel_isa() {
+  if (use_avx512()) return "avx512";
+#ifdef SAFE_PILCO_AVX2_EXP
+  return "avx2";
+#else
+  return "baseline";
+#endif
+}
+
+// request: "auto", "default" (the build's own flags) or "avx512"; returns the row pass now in use.
+std::string set_kernel_isa(const std::string& request) {
+  if (request == "auto") {
+    g_isa_request = 0;
+  } else if (request == "default") {
+    g_isa_request = 1;
+  } else if (request == "avx512") {
+    TORCH_CHECK(cpu_has_avx512(), "set_kernel_isa: this CPU (or this build) has no AVX-512");
+    g_isa_request = 2;
+  } else {
+    TORCH_CHECK(false, "set_kernel_isa: expected 'auto', 'default' or 'avx512', got '", request,
+                "'");
+  }
+  return kernel_isa();
+}
+
 // From _se_moments.cpp: the bindings of its operations.
 void register_se_moments(pybind11::module& m);
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.doc() = "Fused CPU kernels of safe_pilco.moments.se (exp-bilinear pass, SE moment matching)";
   register_se_moments(m);
+  m.def("kernel_isa", &kernel_isa, "The instruction set of the row pass in use");
+  m.def("set_kernel_isa", &set_kernel_isa, "Choose the row pass: auto, default or avx512",
+        py::arg("request"));
   m.def("exp_bilinear_forward", &exp_bilinear_forward, "Fused exp-bilinear forward", py::arg("U"),
         py::arg("V"), py::arg("s"), py::arg("beta_a"), py::arg("beta_b"), py::arg("M"),
         py::arg("need_u"), py::arg("need_v"), py::arg("need_ba"), py::arg("need_bb"),

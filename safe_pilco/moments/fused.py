@@ -33,7 +33,9 @@ __all__ = [
     "compile_flags",
     "exp_bilinear_forward",
     "fused_available",
+    "kernel_isa",
     "load_fused",
+    "set_kernel_isa",
     "supports",
     "unavailable_reason",
 ]
@@ -46,6 +48,11 @@ ENV_BUILD_DIR = "SAFE_PILCO_BUILD_DIR"
 _SOURCE = Path(__file__).with_name("_fused.cpp")
 #: All sources of the extension (``_fused.cpp`` holds the Python bindings).
 _SOURCES = (_SOURCE, Path(__file__).with_name("_se_moments.cpp"))
+#: Headers the sources include (hashed into the build's name with them).
+_HEADERS = (Path(__file__).with_name("_fused_rows.h"),)
+#: Environment variable choosing the row pass's instruction set at load: ``auto`` (the default:
+#: AVX-512 where the CPU has it), ``default`` (the build's flags: AVX2 or baseline) or ``avx512``.
+ENV_ISA = "SAFE_PILCO_KERNEL_ISA"
 _log = logging.getLogger(__name__)
 _lock = threading.Lock()
 _loaded = False
@@ -77,7 +84,9 @@ def compile_flags() -> list[str]:
     (it assumes finite values and, linked into a shared library by gcc < 13, turns on
     flush-to-zero for the whole process). The flags below let gcc vectorise the reductions and,
     through glibc's libmvec, ``exp`` in float32 and in the baseline (non-AVX2) build; the AVX2
-    build has its own float64 ``exp`` (within 1 ulp of glibc's; see ``_fused.cpp``).
+    build has its own float64 ``exp`` (within 1 ulp of glibc's; see ``_fused.cpp``). Whatever
+    the flags, gcc on x86-64 also compiles an AVX-512 copy of the ``(n, n)`` row pass, chosen at
+    run time where the CPU has AVX-512 (see :func:`set_kernel_isa`).
     """
     return [
         "-O3",
@@ -99,7 +108,9 @@ def _extension_name(flags: list[str]) -> str:
     key = " ".join(
         [*flags, torch.__version__, sys.version, str(_SOURCE.resolve()), sys.prefix]
     ).encode()
-    digest = hashlib.sha256(b"".join(p.read_bytes() for p in _SOURCES) + key).hexdigest()[:10]
+    digest = hashlib.sha256(
+        b"".join(p.read_bytes() for p in (*_SOURCES, *_HEADERS)) + key
+    ).hexdigest()[:10]
     flavour = "avx2" if "-mavx2" in flags else "base"
     return f"safe_pilco_fused_{flavour}_{digest}"
 
@@ -210,6 +221,18 @@ def _build() -> ModuleType:
         )
 
 
+def _apply_isa_request(module: ModuleType) -> None:
+    """Apply ``$SAFE_PILCO_KERNEL_ISA`` (when set) to a freshly loaded kernel; a value that is
+    not understood, or ``avx512`` on a CPU without it, is reported and ``auto`` kept."""
+    request = os.environ.get(ENV_ISA, "").strip().lower()
+    if not request:
+        return
+    try:
+        module.set_kernel_isa(request)
+    except RuntimeError as exc:
+        _log.warning("%s=%s ignored (%s); using 'auto'", ENV_ISA, request, str(exc).splitlines()[0])
+
+
 def load_fused() -> ModuleType | None:
     """The compiled kernel module (built on the first call, then cached), or ``None``.
 
@@ -236,6 +259,8 @@ def load_fused() -> ModuleType | None:
                 except Exception as exc:  # a failed build must never break the library
                     _reason = f"build failed: {type(exc).__name__}: {exc}"
                 _build_seconds = time.perf_counter() - start
+                if _module is not None:
+                    _apply_isa_request(_module)
             if _module is None:
                 _log.warning(
                     "safe_pilco fused CPU kernel unavailable (%s); using the pure-torch path",
@@ -243,6 +268,32 @@ def load_fused() -> ModuleType | None:
                 )
         _loaded = True
         return _module
+
+
+def kernel_isa() -> str | None:
+    """Instruction set of the ``(n, n)`` row pass in use: ``"avx512"``, ``"avx2"`` or
+    ``"baseline"``; ``None`` when the kernel is unavailable."""
+    module = load_fused()
+    return None if module is None else str(module.kernel_isa())
+
+
+def set_kernel_isa(request: str) -> str:
+    """Choose the row pass's instruction set; returns the one now in use (see :func:`kernel_isa`).
+
+    ``request``: ``"auto"`` (AVX-512 where the CPU and OS support it, else the build's flags),
+    ``"default"`` (the build's flags: AVX2 or baseline) or ``"avx512"`` (``ValueError`` where the
+    CPU lacks it). The choice holds for the process; results differ between the row passes only
+    by rounding (their ``exp`` and summation orders differ).
+    """
+    if request not in ("auto", "default", "avx512"):
+        raise ValueError(f"request: expected 'auto', 'default' or 'avx512', got {request!r}")
+    module = load_fused()
+    if module is None:
+        raise RuntimeError(f"fused kernel unavailable: {_reason}")
+    try:
+        return str(module.set_kernel_isa(request))
+    except RuntimeError as exc:
+        raise ValueError(str(exc).splitlines()[0]) from None
 
 
 def fused_available() -> bool:

@@ -34,6 +34,27 @@ def kernel(fused_kernel) -> ModuleType:
     return fused_kernel
 
 
+#: The row passes of the kernel: the build's own ("default": AVX2 or baseline) and AVX-512.
+ISAS = ["default", "avx512"]
+
+
+def _cpu_has_avx512() -> bool:
+    """torch's own CPU detection (independent of the kernel's)."""
+    return torch.backends.cpu.get_cpu_capability() == "AVX512"
+
+
+@pytest.fixture(params=ISAS)
+def row_isa(request, kernel) -> Iterator[str]:
+    """Run the test with each row pass of the kernel (AVX-512 where the CPU has it)."""
+    if request.param == "avx512" and not _cpu_has_avx512():
+        pytest.skip("this CPU has no AVX-512")
+    in_use = fused.set_kernel_isa(request.param)
+    try:
+        yield in_use
+    finally:
+        fused.set_kernel_isa("auto")
+
+
 @contextmanager
 def _path(use_fused: bool) -> Iterator[None]:
     """Force the fused (``True``) or pure-torch (``False``) path of ``exp_bilinear_sum``."""
@@ -101,7 +122,7 @@ SHAPE_IDS = ["L{}-P{}-n{}-m{}-k{}-Pd{}-{}".format(*shape) for shape in SHAPES]
 
 @pytest.mark.parametrize("threads", [1, 3])
 @pytest.mark.parametrize("shape", SHAPES, ids=SHAPE_IDS)
-def test_forward_outputs_match_torch_path(kernel, shape, threads):
+def test_forward_outputs_match_torch_path(kernel, row_isa, shape, threads):
     U, V, s, ba, bb, M = _inputs(*shape)
     for needs in [(True,) * 5, (True, False, True, False, False), (False,) * 5]:
         want = se._exp_bilinear_forward_torch(U, V, s, ba, bb, M, *needs)
@@ -115,7 +136,7 @@ def test_forward_outputs_match_torch_path(kernel, shape, threads):
 
 
 @pytest.mark.parametrize("shape", SHAPES[1:6], ids=SHAPE_IDS[1:6])
-def test_forward_outputs_match_torch_path_float32(kernel, shape):
+def test_forward_outputs_match_torch_path_float32(kernel, row_isa, shape):
     U, V, s, ba, bb, M = _inputs(*shape, dtype=torch.float32)
     want = se._exp_bilinear_forward_torch(U, V, s, ba, bb, M, *(True,) * 5)
     got = fused.exp_bilinear_forward(U, V, s, ba, bb, M, *(True,) * 5)
@@ -137,7 +158,7 @@ def _value_and_grads(args, M, grad_y, use_fused: bool) -> list[torch.Tensor]:
 @pytest.mark.parametrize("v_grad", [False, True], ids=["V-const", "V-grad"])
 @pytest.mark.parametrize("beta_grad", [False, True], ids=["beta-const", "beta-grad"])
 @pytest.mark.parametrize("shape", SHAPES[1:5], ids=SHAPE_IDS[1:5])
-def test_gradients_match_torch_path(kernel, shape, v_grad, beta_grad):
+def test_gradients_match_torch_path(kernel, row_isa, shape, v_grad, beta_grad):
     U, V, s, ba, bb, M = _inputs(*shape, seed=1)
     U.requires_grad_()
     s.requires_grad_()
@@ -205,7 +226,7 @@ def test_fused_path_is_used_and_switch_forces_torch(kernel, monkeypatch):
     _assert_close(y_fused, y_torch)
 
 
-def test_extreme_exponents_underflow_and_overflow(kernel):
+def test_extreme_exponents_underflow_and_overflow(kernel, row_isa):
     """Exponents far below -745 give exact zeros (and subnormals near it), as in torch."""
     U, V, s, ba, bb, M = _inputs(1, 2, 9, 7, 3, 1, "3d")
     s = s + torch.tensor([[0.0], [-744.0]], dtype=DT)  # pair 1: Q down to subnormals and 0
@@ -223,7 +244,7 @@ def test_extreme_exponents_underflow_and_overflow(kernel):
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-def test_elementwise_exp_accuracy(kernel, dtype):
+def test_elementwise_exp_accuracy(kernel, row_isa, dtype):
     """With ``n = 1``, ``U = V = 0`` and ``β_a = 1``, ``Qᵀβ_a`` is ``exp(s)`` element by element."""
     gen = torch.Generator().manual_seed(6)
     lo, hi = (-760.0, 720.0) if dtype == torch.float64 else (-110.0, 95.0)
@@ -272,7 +293,7 @@ def test_empty_dimensions(kernel):
             assert bool((g == 0).all()) and bool((w == 0).all()), name
 
 
-def test_se_moment_match_fused_matches_torch(kernel):
+def test_se_moment_match_fused_matches_torch(kernel, row_isa):
     gen = torch.Generator().manual_seed(5)
     n, E, D = 40, 3, 3
     X = torch.randn(n, E, generator=gen, dtype=DT)
@@ -374,3 +395,57 @@ def test_env_var_disables_fused_kernel_in_subprocess(tmp_path):
     assert done.returncode == 0, done.stderr
     assert f"REASON: disabled by {fused.ENV_DISABLE}" in done.stdout
     assert not any(tmp_path.iterdir())  # nothing was built
+
+
+def test_kernel_isa_auto_follows_the_cpu_and_can_be_switched(kernel):
+    """``auto`` takes AVX-512 exactly where torch detects it; ``default`` is the build's own
+    pass; a bad request names the argument; both passes agree to rounding."""
+    build_isa = "avx2" if "-mavx2" in fused.compile_flags() else "baseline"
+    try:
+        assert fused.set_kernel_isa("auto") == ("avx512" if _cpu_has_avx512() else build_isa)
+        assert fused.kernel_isa() == fused.set_kernel_isa("auto")
+        assert fused.set_kernel_isa("default") == build_isa == fused.kernel_isa()
+        with pytest.raises(ValueError, match="request: expected 'auto', 'default' or 'avx512'"):
+            fused.set_kernel_isa("sse2")
+        if not _cpu_has_avx512():
+            with pytest.raises(ValueError, match="no AVX-512"):
+                fused.set_kernel_isa("avx512")
+            return
+        U, V, s, ba, bb, M = _inputs(*SHAPES[-1])
+        outs = {}
+        for isa in ISAS:
+            fused.set_kernel_isa(isa)
+            outs[isa] = fused.exp_bilinear_forward(U, V, s, ba, bb, M, *(True,) * 5)
+        for name, a, b in zip(OUTPUTS, outs["default"], outs["avx512"], strict=True):
+            _assert_close(b, a, name=name)
+            assert not torch.equal(a, b) or name == "y", f"{name}: the same pass ran twice?"
+    finally:
+        fused.set_kernel_isa("auto")
+
+
+@pytest.mark.parametrize("value", ["default", "bogus"])
+def test_env_var_chooses_the_row_pass_in_subprocess(kernel, value):
+    """``SAFE_PILCO_KERNEL_ISA`` is applied when the kernel loads; a value it does not understand
+    is reported once and ``auto`` kept (the kernel stays available)."""
+    script = textwrap.dedent(
+        """
+        import logging
+        logging.basicConfig(level=logging.WARNING)
+        from safe_pilco.moments import fused
+        assert fused.fused_available(), fused.unavailable_reason()
+        print("ISA:", fused.kernel_isa())
+        """
+    )
+    env = {**os.environ, fused.ENV_ISA: value}
+    env.pop(fused.ENV_DISABLE, None)
+    done = subprocess.run(
+        [sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600
+    )
+    assert done.returncode == 0, done.stderr
+    build_isa = "avx2" if "-mavx2" in fused.compile_flags() else "baseline"
+    auto_isa = "avx512" if _cpu_has_avx512() else build_isa
+    assert f"ISA: {build_isa if value == 'default' else auto_isa}" in done.stdout
+    if value == "bogus":
+        assert f"{fused.ENV_ISA}=bogus ignored" in done.stderr
+    else:
+        assert "ignored" not in done.stderr
