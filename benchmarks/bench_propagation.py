@@ -11,7 +11,11 @@ ones measured on this kind of machine (issue 2).
 
     python benchmarks/bench_propagation.py [--sizes 100 300 1000] [--paths torch kernel fused]
         [--isas auto default avx512] [--models exact sparse-300] [--horizons 20 40 80]
-        [--repeats 5] [--threads 2] [--out FILE]
+        [--repeats 5] [--rounds 3] [--threads 2] [--out FILE]
+
+``--rounds K`` times every configuration K times, round after round, so that a drift of the
+machine's speed during the run hits all of them alike; a row's ``median_s`` is then the median
+of its rounds' medians (each in ``round_medians_s``).
 
 ``--isas`` times the C++ paths with each row pass of the ``(n, n)`` kernel: ``auto`` (the
 library's choice: AVX-512 where the CPU has it), ``default`` (the build's AVX2 or baseline pass)
@@ -113,12 +117,30 @@ def measure(
     }
 
 
+def _merge_rounds(found: list[dict]) -> dict:
+    """One row from the rounds of one configuration: the median of the rounds' medians, the
+    smallest time and the largest peak memory seen; ``round_medians_s`` keeps each round's."""
+    medians = sorted(r["median_s"] for r in found)
+    row = dict(found[0])
+    row["median_s"] = medians[len(medians) // 2]
+    row["min_s"] = min(r["min_s"] for r in found)
+    row["peak_rss_gib"] = max(r["peak_rss_gib"] for r in found)
+    row["round_medians_s"] = [r["median_s"] for r in found]
+    return row
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--sizes", type=int, nargs="+", default=[100, 300, 1000])
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument(
+        "--rounds",
+        type=int,
+        default=1,
+        help="time every configuration this many times, interleaved (default 1)",
+    )
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--horizon", type=int, default=40)
     parser.add_argument(
@@ -162,19 +184,29 @@ def main() -> None:
     for kind in args.models:
         if kind != "exact" and not (kind.startswith("sparse-") and kind[7:].isdigit()):
             parser.error(f"--models: expected 'exact' or 'sparse-M', got {kind!r}")
-    rows = []
-    for horizon in args.horizons or [args.horizon]:
-        for kind in args.models:
-            for n in args.sizes:
-                if kind != "exact" and int(kind[7:]) > n:
-                    continue
-                for path in args.paths:
-                    for isa in args.isas if path != "torch" else ["auto"]:
-                        cmd = [sys.executable, __file__, "--worker", str(n), "--path", path]
-                        cmd += ["--repeats", str(args.repeats), "--threads", str(args.threads)]
-                        cmd += ["--horizon", str(horizon), "--model", kind, "--isa", isa]
-                        out = subprocess.run(cmd, check=True, capture_output=True, text=True)
-                        rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
+    if args.rounds < 1:
+        parser.error(f"--rounds: expected a positive count, got {args.rounds}")
+    configs = [
+        (horizon, kind, n, path, isa)
+        for horizon in args.horizons or [args.horizon]
+        for kind in args.models
+        for n in args.sizes
+        if kind == "exact" or int(kind[7:]) <= n
+        for path in args.paths
+        for isa in (args.isas if path != "torch" else ["auto"])
+    ]
+    # Each round times every configuration once, so that a change of the machine's speed during
+    # the run (a shared VM) hits all of them alike; a row's median is over its rounds' medians.
+    runs: dict[tuple, list[dict]] = {config: [] for config in configs}
+    for _ in range(args.rounds):
+        for config in configs:
+            horizon, kind, n, path, isa = config
+            cmd = [sys.executable, __file__, "--worker", str(n), "--path", path]
+            cmd += ["--repeats", str(args.repeats), "--threads", str(args.threads)]
+            cmd += ["--horizon", str(horizon), "--model", kind, "--isa", isa]
+            out = subprocess.run(cmd, check=True, capture_output=True, text=True)
+            runs[config].append(json.loads(out.stdout.strip().splitlines()[-1]))
+    rows = [_merge_rounds(found) for found in runs.values()]
     import torch
 
     print(f"expected_cost() + backward, D=4, F=1, RBF 50, float64, {args.threads} threads")
@@ -201,6 +233,7 @@ def main() -> None:
         "horizons": args.horizons or [args.horizon],
         "models": args.models,
         "repeats": args.repeats,
+        "rounds": args.rounds,
         "reference_tf_s_gib": {str(k): v for k, v in REFERENCE_TF.items()},
     }
     args.out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))

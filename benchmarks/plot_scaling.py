@@ -54,9 +54,11 @@ def _reference(path: Path | None) -> dict[int, tuple[float, float]]:
 
 
 def plot_scaling(
-    exact: Path | None, sparse: Path | None, horizon: Path | None
+    exact: Path | Sequence[Path] | None, sparse: Path | None, horizon: Path | None
 ) -> tuple[Figure, dict[str, Any]]:
-    """The figure and its data: per curve label, the ``(x, seconds, GiB)`` lists it draws."""
+    """The figure and its data: per curve label, the ``(x, seconds, GiB)`` lists it draws.
+    ``exact`` may be several JSON files (e.g. a run over n = 100–1000 and one at n = 3000)."""
+    exact_files = [exact] if exact is None or isinstance(exact, Path) else list(exact)
     curves: dict[str, tuple[list[float], list[float], list[float]]] = {}
 
     def add(label: str, rows: list[dict[str, Any]], key: str) -> None:
@@ -67,7 +69,7 @@ def plot_scaling(
             [float(r["peak_rss_gib"]) for r in rows],
         )
 
-    exact_rows = [r for r in _rows(exact) if r.get("model", "exact") == "exact"]
+    exact_rows = [r for f in exact_files for r in _rows(f) if r.get("model", "exact") == "exact"]
     for path_name in ("fused", "kernel", "torch"):
         rows = [r for r in exact_rows if r["path"] == path_name and r["horizon"] == 40]
         isas = sorted({r.get("isa", "-") for r in rows})
@@ -90,7 +92,7 @@ def plot_scaling(
     for label, (n, secs, gib) in curves.items():
         ax_t.loglog(n, secs, "o-", label=label, gid=label)
         ax_m.semilogx(n, gib, "o-", label=label)
-    ref = _reference(exact)
+    ref = {n: v for f in exact_files for n, v in _reference(f).items()}
     if ref:
         ns = sorted(ref)
         ax_t.loglog(ns, [ref[n][0] for n in ns], "k^--", label="TF/GPflow PILCO (reference)")
@@ -129,7 +131,12 @@ def plot_scaling(
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--exact", type=Path, default=RESULTS / "propagation.json")
+    parser.add_argument(
+        "--exact",
+        type=Path,
+        nargs="+",
+        default=[RESULTS / "propagation.json", RESULTS / "propagation_n3000.json"],
+    )
     parser.add_argument("--sparse", type=Path, default=RESULTS / "propagation_sparse.json")
     parser.add_argument("--horizon", type=Path, default=RESULTS / "propagation_horizon.json")
     parser.add_argument(

@@ -107,3 +107,24 @@ def test_scaling_figure_splits_a_path_by_row_pass_only_when_several_were_timed(
     assert curves["exact, fused rollout (default), avx2"][1] == [0.3]
     assert curves["exact, (n, n) kernel only"][1] == [0.4]  # one row pass: no suffix
     assert "exact, fused rollout (default)" not in curves
+
+
+def test_propagation_rounds_merge_into_one_row_per_configuration():
+    bench = runpy.run_path(str(REPO / "benchmarks" / "bench_propagation.py"), run_name="bench")
+    found = [
+        {**_row(300, s=0.3), "min_s": 0.25, "peak_rss_gib": 0.2},
+        {**_row(300, s=0.1), "min_s": 0.09, "peak_rss_gib": 0.4},
+        {**_row(300, s=0.2), "min_s": 0.15, "peak_rss_gib": 0.3},
+    ]
+    row = bench["_merge_rounds"](found)
+    assert row["median_s"] == 0.2 and row["min_s"] == 0.09 and row["peak_rss_gib"] == 0.4
+    assert row["round_medians_s"] == [0.3, 0.1, 0.2]
+    assert row["n"] == 300 and row["path"] == "fused"
+
+
+def test_scaling_figure_joins_several_exact_files(plot_scaling, tmp_path):
+    small = _write(tmp_path / "a.json", [_row(100, s=0.1)], {"100": [0.28, 0.9]})
+    large = _write(tmp_path / "b.json", [_row(3000, s=9.0)])
+    _fig, data = plot_scaling["plot_scaling"]([small, large], None, None)
+    assert data["curves"]["exact, fused rollout (default)"][:2] == ([100.0, 3000.0], [0.1, 9.0])
+    assert data["reference"] == {100: (0.28, 0.9)}

@@ -131,7 +131,7 @@ std::atomic<int> g_isa_request{0};  // 0 auto, 1 default, 2 avx512
 bool cpu_has_avx512() {
 #ifdef SAFE_PILCO_HAVE_AVX512
   // libgcc's check covers the OS's saving of the AVX-512 registers (XCR0) as well as CPUID.
-  static const bool has = __builtin_cpu_supports("avx512f") &&
+  static const bool has = (__builtin_cpu_init(), true) && __builtin_cpu_supports("avx512f") &&
                           __builtin_cpu_supports("avx512dq") &&
                           __builtin_cpu_supports("avx512vl") && __builtin_cpu_supports("avx512bw");
   return has;

@@ -252,7 +252,7 @@ def load_fused() -> ModuleType | None:
         else:
             _reason = _missing_tool()
             if _reason is None:
-                _log.info("loading the fused CPU kernel (built on first use: about a minute)")
+                _log.info("loading the fused CPU kernel (built on first use: about two minutes)")
                 start = time.perf_counter()
                 try:
                     _module = _build()

@@ -1,6 +1,6 @@
 """Tests of the fused C++ CPU kernel of ``exp_bilinear_sum`` against the pure-torch reference.
 
-The kernel is built once per test session (the first build takes about a minute); the tests of
+The kernel is built once per test session (the first build takes about two minutes); the tests of
 the kernel itself are skipped, with the reason, only where it cannot be built at all.
 """
 
@@ -41,6 +41,11 @@ ISAS = ["default", "avx512"]
 def _cpu_has_avx512() -> bool:
     """torch's own CPU detection (independent of the kernel's)."""
     return torch.backends.cpu.get_cpu_capability() == "AVX512"
+
+
+def _build_isa() -> str:
+    """The row pass the build's own flags give (what ``default`` selects)."""
+    return "avx2" if "-mavx2" in fused.compile_flags() else "baseline"
 
 
 @pytest.fixture(params=ISAS)
@@ -400,7 +405,7 @@ def test_env_var_disables_fused_kernel_in_subprocess(tmp_path):
 def test_kernel_isa_auto_follows_the_cpu_and_can_be_switched(kernel):
     """``auto`` takes AVX-512 exactly where torch detects it; ``default`` is the build's own
     pass; a bad request names the argument; both passes agree to rounding."""
-    build_isa = "avx2" if "-mavx2" in fused.compile_flags() else "baseline"
+    build_isa = _build_isa()
     try:
         assert fused.set_kernel_isa("auto") == ("avx512" if _cpu_has_avx512() else build_isa)
         assert fused.kernel_isa() == fused.set_kernel_isa("auto")
@@ -442,7 +447,7 @@ def test_env_var_chooses_the_row_pass_in_subprocess(kernel, value):
         [sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600
     )
     assert done.returncode == 0, done.stderr
-    build_isa = "avx2" if "-mavx2" in fused.compile_flags() else "baseline"
+    build_isa = _build_isa()
     auto_isa = "avx512" if _cpu_has_avx512() else build_isa
     assert f"ISA: {build_isa if value == 'default' else auto_isa}" in done.stdout
     if value == "bogus":
