@@ -124,9 +124,9 @@ namespace rows_avx512 {
 #pragma GCC pop_options
 #endif
 
-// Which row pass runs: "auto" (AVX-512 where the CPU has it), "default" (the build's flags) or
-// "avx512" (refused where the CPU lacks it); set_kernel_isa switches it for tests and benchmarks.
-std::atomic<int> g_isa_request{0};  // 0 auto, 1 default, 2 avx512
+// Which row pass runs: AVX-512 where the CPU has it, unless set_kernel_isa("default") asked for
+// the build's own (for tests and benchmarks).
+std::atomic<bool> g_force_default{false};
 
 bool cpu_has_avx512() {
 #ifdef SAFE_PILCO_HAVE_AVX512
@@ -140,7 +140,7 @@ bool cpu_has_avx512() {
 #endif
 }
 
-bool use_avx512() { return g_isa_request.load() != 1 && cpu_has_avx512(); }
+bool use_avx512() { return !g_force_default.load() && cpu_has_avx512(); }
 
 template <typename scalar_t>
 RowFn<scalar_t> avx512_row_fn(int64_t k) {
@@ -322,12 +322,12 @@ std::string kernel_isa() {
 // request: "auto", "default" (the build's own flags) or "avx512"; returns the row pass now in use.
 std::string set_kernel_isa(const std::string& request) {
   if (request == "auto") {
-    g_isa_request = 0;
+    g_force_default = false;
   } else if (request == "default") {
-    g_isa_request = 1;
-  } else if (request == "avx512") {
+    g_force_default = true;
+  } else if (request == "avx512") {  // as "auto", but refused where it would not be AVX-512
     TORCH_CHECK(cpu_has_avx512(), "set_kernel_isa: this CPU (or this build) has no AVX-512");
-    g_isa_request = 2;
+    g_force_default = false;
   } else {
     TORCH_CHECK(false, "set_kernel_isa: expected 'auto', 'default' or 'avx512', got '", request,
                 "'");

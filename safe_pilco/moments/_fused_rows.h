@@ -44,7 +44,7 @@ inline __m512d exp8(__m512d x) {
 }
 #endif
 
-#ifdef SAFE_PILCO_AVX2_EXP
+#if !SP_ROWS_AVX512 && defined(SAFE_PILCO_AVX2_EXP)  // (the AVX-512 copy uses exp8)
 // exp of 4 doubles, within 1 ulp of glibc's exp (and ~20% faster than libmvec's here, for the
 // short dependency chains). x = k ln2 + r, |r| <= ln2/2, with k rounded by the "magic number"
 // 1.5 2^52 (the integer k then sits in the low mantissa bits); exp(r) = 1 + r + r^2 q(r), q of
