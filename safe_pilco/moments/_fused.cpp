@@ -14,10 +14,19 @@
 // are taken in blocks of kRows, each block sweeps the columns in chunks of kChunk that stay in L1
 // (exponent, exp, then every accumulation), row by row.
 //
+// Symmetric pairs: the caller may declare the pairs p < sym_pairs symmetric (m == n, U[i] . V[j] +
+// s[j] = U[j] . V[i] + s[i] in exact arithmetic, beta_a = beta_b and M symmetric: the diagonal
+// pairs a = b of the SE moments). Their row blocks then sweep only the columns from the block's
+// first row on: each entry right of the diagonal block stands for itself and its mirror image
+// (twice in y; its mirror adds G[i, j] to col_sum[i] and G[i, j] V[i] to jac_u[j], the latter
+// through a (k, m) column accumulator added to jac_u at the end). Half the exponentials and half
+// of M's traffic; only for y, jac_u and col_sum (need_v, need_ba and need_bb must be false).
+//
 // Work split: the L * P * n rows, in (pair, row) order, are cut into one contiguous range per
-// thread (at::parallel_for, so torch.get_num_threads() is respected). A pair wholly inside a range
-// accumulates its column sums straight into the outputs; a pair cut between ranges accumulates
-// into per-range buffers that are added up after the parallel section.
+// thread (at::parallel_for, so torch.get_num_threads() is respected), of equal work (a row of a
+// symmetric pair sweeps fewer columns). A pair wholly inside a range accumulates its column sums
+// straight into the outputs; a pair cut between ranges accumulates into per-range buffers that
+// are added up after the parallel section.
 //
 // Build flags (see fused.py): -O3 -fno-math-errno -fno-trapping-math -fassociative-math
 // -fno-signed-zeros -ffp-contract=fast (vectorised reductions and libmvec exp; no -ffast-math,
@@ -91,6 +100,7 @@ struct PairData {
   const scalar_t* M;   // (n, m) or nullptr
   scalar_t* jac_u;     // (n, k) or nullptr
   scalar_t* jac_ba;    // (n,) or nullptr
+  bool sym;            // G is symmetric (m == n): only the blocks on and right of the diagonal
 };
 
 // Column accumulators of one pair (each nullptr when not needed).
@@ -99,6 +109,7 @@ struct ColumnAcc {
   scalar_t* col;  // (m,) sum_i G[i, j]
   scalar_t* qtb;  // (m,) sum_i beta_a[i] Q[i, j]
   scalar_t* jvt;  // (k, m) sum_i G[i, j] U[i, :] (transposed)
+  scalar_t* jmt;  // (k, m) symmetric pair: the mirrored entries' part of dy/dU (transposed)
 };
 
 template <typename scalar_t>
@@ -154,15 +165,17 @@ RowFn<scalar_t> avx512_row_fn(int64_t k) {
 template <typename scalar_t>
 void run_kernel(const at::Tensor& U, const at::Tensor& Vt, const at::Tensor& s,
                 const at::Tensor& beta_a, const at::Tensor& beta_b, const at::Tensor& M,
-                int64_t pd, at::Tensor& y, at::Tensor& jac_u, at::Tensor& jvt,
-                at::Tensor& col_sum, at::Tensor& jac_ba, at::Tensor& qtb) {
+                int64_t pd, int64_t psym, at::Tensor& y, at::Tensor& jac_u, at::Tensor& jvt,
+                at::Tensor& jmt, at::Tensor& col_sum, at::Tensor& jac_ba, at::Tensor& qtb) {
   const int64_t L = U.size(0), P = U.size(1), n = U.size(2), k = U.size(3);
   const int64_t m = Vt.size(3);
   const int64_t pairs = L * P;
   const int64_t rows = pairs * n;
   const bool need_u = jac_u.defined(), need_v = jvt.defined(), need_s = col_sum.defined();
   const bool need_ba = jac_ba.defined(), need_bb = qtb.defined();
-  const int64_t col_width = (need_s ? m : 0) + (need_bb ? m : 0) + (need_v ? k * m : 0);
+  const bool need_m = jmt.defined();  // symmetric pairs with need_u
+  const int64_t col_width =
+      (need_s ? m : 0) + (need_bb ? m : 0) + (need_v ? k * m : 0) + (need_m ? k * m : 0);
 
   const scalar_t* pu = U.data_ptr<scalar_t>();
   const scalar_t* pvt = Vt.data_ptr<scalar_t>();
@@ -176,6 +189,7 @@ void run_kernel(const at::Tensor& U, const at::Tensor& Vt, const at::Tensor& s,
   scalar_t* py = y.data_ptr<scalar_t>();
   scalar_t* pju = need_u ? jac_u.data_ptr<scalar_t>() : nullptr;
   scalar_t* pjvt = need_v ? jvt.data_ptr<scalar_t>() : nullptr;
+  scalar_t* pjmt = need_m ? jmt.data_ptr<scalar_t>() : nullptr;  // (L, psym, k, m)
   scalar_t* pcol = need_s ? col_sum.data_ptr<scalar_t>() : nullptr;
   scalar_t* pjba = need_ba ? jac_ba.data_ptr<scalar_t>() : nullptr;
   scalar_t* pqtb = need_bb ? qtb.data_ptr<scalar_t>() : nullptr;
@@ -191,6 +205,31 @@ void run_kernel(const at::Tensor& U, const at::Tensor& Vt, const at::Tensor& s,
   std::vector<scalar_t> part_y(ranges * 2, scalar_t(0));
   std::vector<int64_t> part_pair(ranges * 2, -1);
 
+  // Range boundaries (global row indices) of equal work: rows [0, r) of a pair cost r m entries,
+  // or about r m - r (r - 1) / 2 for a symmetric one.
+  auto is_sym = [&](int64_t pr) { return pr % P < psym; };
+  auto work_rows = [&](int64_t pr, int64_t r) {
+    const double dr = static_cast<double>(r), dm = static_cast<double>(m);
+    return is_sym(pr) ? dr * dm - 0.5 * dr * (dr - 1) : dr * dm;
+  };
+  std::vector<double> pair_start(pairs + 1, 0.0);
+  for (int64_t pr = 0; pr < pairs; ++pr) pair_start[pr + 1] = pair_start[pr] + work_rows(pr, n);
+  std::vector<int64_t> bound(ranges + 1, rows);
+  bound[0] = 0;
+  for (int64_t t = 1; t < ranges; ++t) {
+    const double target = pair_start[pairs] * static_cast<double>(t) / static_cast<double>(ranges);
+    const int64_t pr = std::min<int64_t>(
+        pairs - 1,
+        std::upper_bound(pair_start.begin(), pair_start.end(), target) - pair_start.begin() - 1);
+    int64_t lo = 0, hi = n;  // first row r with work_rows(pr, r) >= target - pair_start[pr]
+    while (lo < hi) {
+      const int64_t mid = (lo + hi) / 2;
+      if (work_rows(pr, mid) < target - pair_start[pr]) lo = mid + 1;
+      else hi = mid;
+    }
+    bound[t] = std::max(bound[t - 1], pr * n + lo);
+  }
+
   auto pair_data = [&](int64_t pr) {
     const int64_t l = pr / P, p = pr % P;
     PairData<scalar_t> d;
@@ -203,29 +242,34 @@ void run_kernel(const at::Tensor& U, const at::Tensor& Vt, const at::Tensor& s,
     if (p < pd) d.M = pM + l * m_stride_l + p * m_stride_p;
     d.jac_u = need_u ? pju + pr * n * k : nullptr;
     d.jac_ba = need_ba ? pjba + pr * n : nullptr;
+    d.sym = p < psym;
     return d;
   };
 
   at::parallel_for(0, ranges, 1, [&](int64_t b, int64_t e) {
     for (int64_t t = b; t < e; ++t) {
-      const int64_t start = rows * t / ranges, stop = rows * (t + 1) / ranges;
+      const int64_t start = bound[t], stop = bound[t + 1];
       if (start >= stop) continue;
       for (int64_t pr = start / n; pr * n < stop; ++pr) {
         const int64_t r0 = std::max(start, pr * n) - pr * n;
         const int64_t r1 = std::min(stop, (pr + 1) * n) - pr * n;
         const PairData<scalar_t> d = pair_data(pr);
-        ColumnAcc<scalar_t> acc{nullptr, nullptr, nullptr};
+        ColumnAcc<scalar_t> acc{nullptr, nullptr, nullptr, nullptr};
+        const bool mirror = need_m && d.sym;
+        const int64_t pm = (pr / P) * psym + pr % P;  // index into jmt
         if (r0 == 0 && r1 == n) {  // whole pair in this range: accumulate in place
           acc.col = need_s ? pcol + pr * m : nullptr;
           acc.qtb = need_bb ? pqtb + pr * m : nullptr;
           acc.jvt = need_v ? pjvt + pr * k * m : nullptr;
+          acc.jmt = mirror ? pjmt + pm * k * m : nullptr;
           py[pr] = row_fn(d, acc, k, m, r0, r1);
         } else {  // cut pair: slot 0 if it is this range's first pair, else slot 1
           const int64_t slot = 2 * t + (pr == start / n ? 0 : 1);
           scalar_t* buf = part_cols.data() + slot * col_width;
           if (need_s) { acc.col = buf; buf += m; }
           if (need_bb) { acc.qtb = buf; buf += m; }
-          if (need_v) acc.jvt = buf;
+          if (need_v) { acc.jvt = buf; buf += k * m; }
+          if (mirror) acc.jmt = buf;
           part_pair[slot] = pr;
           part_y[slot] = row_fn(d, acc, k, m, r0, r1);
         }
@@ -245,6 +289,7 @@ void run_kernel(const at::Tensor& U, const at::Tensor& Vt, const at::Tensor& s,
     if (need_s) add(pcol + pr * m, m);
     if (need_bb) add(pqtb + pr * m, m);
     if (need_v) add(pjvt + pr * k * m, k * m);
+    if (need_m && is_sym(pr)) add(pjmt + ((pr / P) * psym + pr % P) * k * m, k * m);
   }
 }
 
@@ -253,7 +298,8 @@ void run_kernel(const at::Tensor& U, const at::Tensor& Vt, const at::Tensor& s,
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor>
 exp_bilinear_forward(const at::Tensor& U_in, const at::Tensor& V_in, const at::Tensor& s_in,
                      const at::Tensor& ba_in, const at::Tensor& bb_in, const at::Tensor& M_in,
-                     bool need_u, bool need_v, bool need_ba, bool need_bb, bool need_s) {
+                     bool need_u, bool need_v, bool need_ba, bool need_bb, bool need_s,
+                     int64_t sym_pairs) {
   TORCH_CHECK(U_in.dim() == 4, "U must be (L, P, n, k)");
   const int64_t L = U_in.size(0), P = U_in.size(1), n = U_in.size(2), k = U_in.size(3);
   TORCH_CHECK(V_in.dim() == 4 && V_in.size(0) == L && V_in.size(1) == P && V_in.size(3) == k,
@@ -284,6 +330,10 @@ exp_bilinear_forward(const at::Tensor& U_in, const at::Tensor& V_in, const at::T
     M = M_in;
     if (M.stride(-1) != 1 || M.stride(-2) != m) M = M.contiguous();
   }
+  TORCH_CHECK(sym_pairs >= 0 && sym_pairs <= P, "sym_pairs must be in [0, P]");
+  TORCH_CHECK(sym_pairs == 0 || (m == n && !need_v && !need_ba && !need_bb),
+              "sym_pairs > 0 needs m == n and only y, jac_u and col_sum");
+  const int64_t psym = sym_pairs;
   const at::Tensor U = U_in.contiguous();
   const at::Tensor Vt = V_in.transpose(-1, -2).contiguous();  // (L, P, k, m)
   const at::Tensor s = s_in.contiguous();
@@ -293,17 +343,20 @@ exp_bilinear_forward(const at::Tensor& U_in, const at::Tensor& V_in, const at::T
   at::Tensor y = at::zeros({L, P}, opts);
   at::Tensor jac_u = need_u ? at::empty({L, P, n, k}, opts) : at::Tensor();
   at::Tensor jvt = need_v ? at::zeros({L, P, k, m}, opts) : at::Tensor();
+  at::Tensor jmt = need_u && psym > 0 ? at::zeros({L, psym, k, m}, opts) : at::Tensor();
   at::Tensor col_sum = need_s ? at::zeros({L, P, m}, opts) : at::Tensor();
   at::Tensor jac_ba = need_ba ? at::empty({L, P, n}, opts) : at::Tensor();
   at::Tensor qtb = need_bb ? at::zeros({L, P, m}, opts) : at::Tensor();
   if (L * P * n * m > 0) {
     AT_DISPATCH_FLOATING_TYPES(dtype, "exp_bilinear_forward", [&] {
-      run_kernel<scalar_t>(U, Vt, s, ba, bb, M, pd, y, jac_u, jvt, col_sum, jac_ba, qtb);
+      run_kernel<scalar_t>(U, Vt, s, ba, bb, M, pd, psym, y, jac_u, jvt, jmt, col_sum, jac_ba,
+                           qtb);
     });
   } else {
     if (need_u) jac_u.zero_();
     if (need_ba) jac_ba.zero_();
   }
+  if (jmt.defined() && L * n * m > 0) jac_u.narrow(1, 0, psym).add_(jmt.transpose(-1, -2));
   at::Tensor jac_v = need_v ? jvt.transpose(-1, -2).contiguous() : at::empty({0}, opts);
   auto or_empty = [&](const at::Tensor& t) { return t.defined() ? t : at::empty({0}, opts); };
   return {y, or_empty(jac_u), jac_v, or_empty(col_sum), or_empty(jac_ba), or_empty(qtb)};
@@ -347,5 +400,5 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("exp_bilinear_forward", &exp_bilinear_forward, "Fused exp-bilinear forward", py::arg("U"),
         py::arg("V"), py::arg("s"), py::arg("beta_a"), py::arg("beta_b"), py::arg("M"),
         py::arg("need_u"), py::arg("need_v"), py::arg("need_ba"), py::arg("need_bb"),
-        py::arg("need_s"), py::call_guard<py::gil_scoped_release>());
+        py::arg("need_s"), py::arg("sym_pairs") = 0, py::call_guard<py::gil_scoped_release>());
 }

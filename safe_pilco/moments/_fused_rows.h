@@ -137,22 +137,41 @@ inline scalar_t lane_sum(int64_t len, F&& f) {
 // Rows [r0, r1) of one pair; returns their contribution to y. The rows are taken kRows at a
 // time, and each column chunk is swept by all rows of the block before the next chunk, so the
 // chunk's V^T, s, beta_b and column accumulators are reused from L1. K > 0: k known at compile
-// time (register accumulation over k); K == 0: any k.
+// time (register accumulation over k); K == 0: any k. A symmetric pair (d.sym) sweeps, per row
+// block [ib, ib + nr), the segment of columns [ib, ib + nr) as it is and the segment [ib + nr, m)
+// with each entry standing also for its mirror image (see _fused.cpp).
 template <typename scalar_t, int K>
 scalar_t process_rows(const PairData<scalar_t>& d, const ColumnAcc<scalar_t>& acc, int64_t k,
                       int64_t m, int64_t r0, int64_t r1) {
   alignas(64) scalar_t e[kChunk] = {};  // kChunk is a multiple of the vector width
-  alignas(64) scalar_t g[kChunk];
+  // G of the block's rows on the chunk: the column sums are taken once per block (one store per
+  // column and block, not per entry); the rows past the block's end stay zero.
+  alignas(64) scalar_t gblk[kRows][kChunk] = {};
   const int64_t kk = K > 0 ? K : k;
   const scalar_t* __restrict vt = d.vt;
   std::vector<scalar_t> ju(kRows * std::max<int64_t>(kk, 1));
+  // Symmetric pair: V of the block's rows, for the mirrored entries' part of dy/dU.
+  std::vector<scalar_t> vrow(d.sym && acc.jmt ? kRows * kk : 0);
   scalar_t y = 0;
   for (int64_t ib = r0; ib < r1; ib += kRows) {
     const int64_t nr = std::min<int64_t>(kRows, r1 - ib);
     std::fill(ju.begin(), ju.end(), scalar_t(0));
     scalar_t jba[kRows] = {};
-    for (int64_t j0 = 0; j0 < m; j0 += kChunk) {
-      const int64_t len = std::min(kChunk, m - j0);
+    scalar_t mirror_row[kRows] = {};  // symmetric pair: sum of the row's mirrored entries
+    if (nr < kRows) {
+      for (int64_t r = nr; r < kRows; ++r) std::fill(gblk[r], gblk[r] + kChunk, scalar_t(0));
+    }
+    if (!vrow.empty()) {
+      std::fill(vrow.begin(), vrow.end(), scalar_t(0));
+      for (int64_t r = 0; r < nr; ++r)
+        for (int64_t c = 0; c < kk; ++c) vrow[r * kk + c] = vt[c * m + ib + r];
+    }
+    for (int seg = 0; seg < (d.sym ? 2 : 1); ++seg) {
+    const bool mirror = d.sym && seg == 1;
+    const int64_t c0 = d.sym ? (seg == 0 ? ib : ib + nr) : 0;
+    const int64_t c1 = d.sym && seg == 0 ? ib + nr : m;
+    for (int64_t j0 = c0; j0 < c1; j0 += kChunk) {
+      const int64_t len = std::min(kChunk, c1 - j0);
       const scalar_t* __restrict sj = d.s + j0;
       const scalar_t* __restrict bbj = d.bb + j0;
       const scalar_t* __restrict vtj = vt + j0;
@@ -160,6 +179,7 @@ scalar_t process_rows(const PairData<scalar_t>& d, const ColumnAcc<scalar_t>& ac
         const int64_t i = ib + r;
         const scalar_t* __restrict ui = d.u + i * kk;
         const scalar_t bai = d.ba[i];
+        scalar_t* __restrict g = gblk[r];
         // Exponent U[i] . V[j] + s[j], then Q[i, j] = exp of it.
         if constexpr (K > 0) {
           scalar_t uc[K];
@@ -180,28 +200,30 @@ scalar_t process_rows(const PairData<scalar_t>& d, const ColumnAcc<scalar_t>& ac
         }
         exp_inplace(e, len);
         // G = (beta_a beta_b - M) o Q, its row sum and (Q beta_b)[i].
+        scalar_t row_part;
         if (d.M) {
           const scalar_t* __restrict mj = d.M + i * m + j0;
-          y += lane_sum<scalar_t>(len, [&](int64_t j) {
+          row_part = lane_sum<scalar_t>(len, [&](int64_t j) {
             const scalar_t gj = (bai * bbj[j] - mj[j]) * e[j];
             g[j] = gj;
             return gj;
           });
         } else {
-          y += lane_sum<scalar_t>(len, [&](int64_t j) {
+          row_part = lane_sum<scalar_t>(len, [&](int64_t j) {
             const scalar_t gj = bai * bbj[j] * e[j];
             g[j] = gj;
             return gj;
           });
         }
+        y += row_part;
+        if (mirror) {
+          y += row_part;
+          mirror_row[r] += row_part;
+        }
         if (d.jac_ba) jba[r] += lane_sum<scalar_t>(len, [&](int64_t j) { return e[j] * bbj[j]; });
         if (acc.qtb) {
           scalar_t* __restrict q = acc.qtb + j0;
           for (int64_t j = 0; j < len; ++j) q[j] += bai * e[j];
-        }
-        if (acc.col) {
-          scalar_t* __restrict cs = acc.col + j0;
-          for (int64_t j = 0; j < len; ++j) cs[j] += g[j];
         }
         if (d.jac_u) {
           scalar_t* jur = ju.data() + r * kk;
@@ -228,6 +250,42 @@ scalar_t process_rows(const PairData<scalar_t>& d, const ColumnAcc<scalar_t>& ac
           }
         }
       }
+      // Column sums of the block's G on the chunk, and for a symmetric pair's mirrored entries
+      // sum_r G[i_r, j] V[i_r] into dy/dU[j].
+      if (acc.col) {
+        scalar_t* __restrict cs = acc.col + j0;
+        for (int64_t j = 0; j < len; ++j) {
+          scalar_t sum = 0;
+#pragma GCC unroll 16
+          for (int64_t r = 0; r < kRows; ++r) sum += gblk[r][j];
+          cs[j] += sum;
+        }
+      }
+      if (mirror && acc.jmt) {
+        const scalar_t* __restrict vr = vrow.data();
+        if constexpr (K > 0) {
+          for (int c = 0; c < K; ++c) {
+            scalar_t v[kRows];
+            for (int64_t r = 0; r < kRows; ++r) v[r] = vr[r * K + c];
+            scalar_t* __restrict jm = acc.jmt + c * m + j0;
+            for (int64_t j = 0; j < len; ++j) {
+              scalar_t sum = jm[j];
+#pragma GCC unroll 16
+              for (int64_t r = 0; r < kRows; ++r) sum += gblk[r][j] * v[r];
+              jm[j] = sum;
+            }
+          }
+        } else {
+          for (int64_t c = 0; c < kk; ++c) {
+            scalar_t* __restrict jm = acc.jmt + c * m + j0;
+            for (int64_t r = 0; r < nr; ++r) {
+              const scalar_t v = vr[r * kk + c];
+              for (int64_t j = 0; j < len; ++j) jm[j] += gblk[r][j] * v;
+            }
+          }
+        }
+      }
+    }
     }
     for (int64_t r = 0; r < nr; ++r) {
       const int64_t i = ib + r;
@@ -235,6 +293,7 @@ scalar_t process_rows(const PairData<scalar_t>& d, const ColumnAcc<scalar_t>& ac
         for (int64_t c = 0; c < kk; ++c) d.jac_u[i * kk + c] = ju[r * kk + c];
       }
       if (d.jac_ba) d.jac_ba[i] = jba[r];
+      if (d.sym && acc.col) acc.col[i] += mirror_row[r];
     }
   }
   return y;

@@ -34,14 +34,16 @@
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor>
 exp_bilinear_forward(const at::Tensor& U_in, const at::Tensor& V_in, const at::Tensor& s_in,
                      const at::Tensor& ba_in, const at::Tensor& bb_in, const at::Tensor& M_in,
-                     bool need_u, bool need_v, bool need_ba, bool need_bb, bool need_s);
+                     bool need_u, bool need_v, bool need_ba, bool need_bb, bool need_s,
+                     int64_t sym_pairs);
 
 namespace {
 
 // Cholesky of the SPD E x E matrix A (row-major); inv = A^-1, returns log|A|, or NaN when A has
 // no Cholesky factor (a non-positive or non-finite pivot).
-template <typename scalar_t>
-scalar_t spd_inverse_logdet(const scalar_t* A, int64_t E, scalar_t* inv, scalar_t* work) {
+template <typename scalar_t, int EC = 0>
+scalar_t spd_inverse_logdet(const scalar_t* A, int64_t E_rt, scalar_t* inv, scalar_t* work) {
+  const int64_t E = EC > 0 ? EC : E_rt;
   scalar_t* Lc = work;          // E x E lower factor
   scalar_t* Li = work + E * E;  // E x E inverse of the factor
   scalar_t logdet = 0;
@@ -82,9 +84,10 @@ scalar_t spd_inverse_logdet(const scalar_t* A, int64_t E, scalar_t* inv, scalar_
 
 // grad_A = -A^-1 sym(G) A^-1 + g_logdet A^-1 for (inv, logdet) = spd_inverse_logdet(A); G is
 // overwritten (symmetrised); out is E x E; work E x E.
-template <typename scalar_t>
-void spd_inverse_logdet_backward(const scalar_t* inv, scalar_t* G, scalar_t g_logdet, int64_t E,
-                                 scalar_t* out, scalar_t* work) {
+template <typename scalar_t, int EC = 0>
+void spd_inverse_logdet_backward(const scalar_t* inv, scalar_t* G, scalar_t g_logdet,
+                                 int64_t E_rt, scalar_t* out, scalar_t* work) {
+  const int64_t E = EC > 0 ? EC : E_rt;
   for (int64_t i = 0; i < E; ++i) {
     for (int64_t j = 0; j < i; ++j) {
       const scalar_t s = scalar_t(0.5) * (G[i * E + j] + G[j * E + i]);
@@ -111,6 +114,24 @@ void spd_inverse_logdet_backward(const scalar_t* inv, scalar_t* G, scalar_t g_lo
 struct Sizes {
   int64_t L, Lt, n, E, D, P;
 };
+
+// f(std::integral_constant<int, E>{}) for the input dimensions of most models (state plus
+// action, 2 to 8), f(std::integral_constant<int, 0>{}) for any other: the functions below take
+// it as EC, and with EC > 0 their loops over E have compile-time bounds (unrolled; this about
+// halved the rollout's backward pass at n = 300 and n = 1000).
+template <typename F>
+void dispatch_dim(int64_t E, F&& f) {
+  switch (E) {
+    case 2: f(std::integral_constant<int, 2>{}); break;
+    case 3: f(std::integral_constant<int, 3>{}); break;
+    case 4: f(std::integral_constant<int, 4>{}); break;
+    case 5: f(std::integral_constant<int, 5>{}); break;
+    case 6: f(std::integral_constant<int, 6>{}); break;
+    case 7: f(std::integral_constant<int, 7>{}); break;
+    case 8: f(std::integral_constant<int, 8>{}); break;
+    default: f(std::integral_constant<int, 0>{}); break;
+  }
+}
 
 template <typename scalar_t>
 struct Inputs {
@@ -142,13 +163,13 @@ void pair_outputs(int64_t D, std::vector<int64_t>& ia, std::vector<int64_t>& ib)
 
 // Forward of one batch entry l: fills the step-1 results and the inputs of the (n, n) pass.
 // Returns false when a Cholesky factor does not exist.
-template <typename scalar_t>
+template <typename scalar_t, int EC>
 bool forward_entry(const Sizes& z, const Inputs<scalar_t>& in, int64_t l,
                    const std::vector<int64_t>& ia, const std::vector<int64_t>& ib,
                    scalar_t* mean_f, scalar_t* factor, scalar_t* tb, scalar_t* q, scalar_t* binv,
                    scalar_t* rinv, scalar_t* tmat, scalar_t* logdet_r, scalar_t* U, scalar_t* V,
                    scalar_t* s, scalar_t* BA, scalar_t* BB, bool need_v_const) {
-  const int64_t n = z.n, E = z.E, D = z.D, P = z.P, k = E + 1;
+  const int64_t n = z.n, E = EC > 0 ? EC : z.E, D = z.D, P = z.P, k = E + 1;
   const int64_t lt = z.Lt == 1 ? 0 : l;
   const scalar_t* m = in.mean + l * E;
   const scalar_t* S = in.cov + l * E * E;
@@ -169,7 +190,7 @@ bool forward_entry(const Sizes& z, const Inputs<scalar_t>& in, int64_t l,
       for (int64_t f = 0; f < E; ++f)
         A[e * E + f] = ila[e] * S[e * E + f] * ila[f] + (e == f ? scalar_t(1) : scalar_t(0));
     scalar_t* Bi = binv + a * E * E;
-    const scalar_t logdet = spd_inverse_logdet(A.data(), E, Bi, work.data());
+    const scalar_t logdet = spd_inverse_logdet<scalar_t, EC>(A.data(), E, Bi, work.data());
     if (std::isnan(logdet)) return false;
     const scalar_t c0 = lsf[a] - scalar_t(0.5) * logdet;
     scalar_t mu = 0;
@@ -207,7 +228,7 @@ bool forward_entry(const Sizes& z, const Inputs<scalar_t>& in, int64_t l,
       for (int64_t f = 0; f < E; ++f)
         A[e * E + f] = p[e] * S[e * E + f] * p[f] + (e == f ? scalar_t(1) : scalar_t(0));
     scalar_t* Ri = rinv + pp * E * E;
-    const scalar_t logdet = spd_inverse_logdet(A.data(), E, Ri, work.data());
+    const scalar_t logdet = spd_inverse_logdet<scalar_t, EC>(A.data(), E, Ri, work.data());
     if (std::isnan(logdet)) return false;
     logdet_r[pp] = logdet;
     scalar_t* T = tmat + pp * E * E;
@@ -308,6 +329,8 @@ std::vector<at::Tensor> se_moments_forward(const at::Tensor& mean, const at::Ten
     Sizes z{L, Lt, n, E, D, P};
     // The batch entries are independent (each writes its own slices; with one shared GP only
     // entry 0 writes V, BA, BB): split between threads.
+    dispatch_dim(E, [&](auto ec) {
+    constexpr int EC = decltype(ec)::value;
     at::parallel_for(0, L, 1, [&](int64_t l0, int64_t l1) {
     std::vector<scalar_t> bscratch(2 * P * n);
     for (int64_t l = l0; l < l1; ++l) {
@@ -315,7 +338,7 @@ std::vector<at::Tensor> se_moments_forward(const at::Tensor& mean, const at::Ten
       const bool own = Lt > 1 || l == 0;  // this entry writes V, BA, BB of its GP
       scalar_t* ba = own ? BA.data_ptr<scalar_t>() + lt * P * n : bscratch.data();
       scalar_t* bb = own ? BB.data_ptr<scalar_t>() + lt * P * n : bscratch.data() + P * n;
-      ok_entry[l] = forward_entry<scalar_t>(
+      ok_entry[l] = forward_entry<scalar_t, EC>(
           z, in, l, ia, ib, mean_f.data_ptr<scalar_t>() + l * D,
           factor.data_ptr<scalar_t>() + l * E * D, tb.data_ptr<scalar_t>() + l * D * n * E,
           q.data_ptr<scalar_t>() + l * D * n, binv.data_ptr<scalar_t>() + l * D * E * E,
@@ -325,6 +348,7 @@ std::vector<at::Tensor> se_moments_forward(const at::Tensor& mean, const at::Ten
           own);
     }
     });
+    });
   });
   const bool ok = std::all_of(ok_entry.begin(), ok_entry.end(), [](char c) { return c != 0; });
   TORCH_CHECK(ok, "se_moments_forward: cholesky failed (the input covariance is not positive "
@@ -332,8 +356,10 @@ std::vector<at::Tensor> se_moments_forward(const at::Tensor& mean, const at::Ten
   const at::Tensor Ve = V.expand({L, P, n, k}), BAe = BA.expand({L, P, n});
   const at::Tensor BBe = BB.expand({L, P, n});
   const bool need_v = need_grad && need_term_grad;
+  // The diagonal pairs (a = b, the first D) have symmetric (n, n) terms; the kernel sweeps half
+  // of each unless the GP's own gradients need its dy/dV, dy/dbeta.
   auto kernel = exp_bilinear_forward(U, Ve, s, BAe, BBe, latent ? inv_k : at::Tensor(), need_grad,
-                                     need_v, need_v, need_v, need_grad);
+                                     need_v, need_v, need_v, need_grad, need_v ? 0 : D);
   at::Tensor y = std::get<0>(kernel);  // (L, P)
   AT_DISPATCH_FLOATING_TYPES(dtype, "se_moments_cov", [&] {
     const scalar_t* py = y.data_ptr<scalar_t>();
@@ -367,16 +393,16 @@ std::vector<at::Tensor> se_moments_backward(
     const at::Tensor& jac_v, const at::Tensor& col_sum, const at::Tensor& jac_ba,
     const at::Tensor& jac_bb, const at::Tensor& g_mean_f_in, const at::Tensor& g_cov_f_in,
     const at::Tensor& g_factor_in, bool need_term_grad) {
-  const int64_t L = mean.size(0), E = mean.size(1), Lt = X.size(0), n = X.size(1);
-  const int64_t D = il.size(1), P = D * (D + 1) / 2, k = E + 1;
+  const int64_t L = mean.size(0), E_in = mean.size(1), Lt = X.size(0), n = X.size(1);
+  const int64_t D = il.size(1), P = D * (D + 1) / 2;
   const auto opts = mean.options();
   const at::Tensor g_mean_f = g_mean_f_in.contiguous(), g_cov_f = g_cov_f_in.contiguous();
   const at::Tensor g_factor = g_factor_in.contiguous();
-  at::Tensor g_mean = at::zeros({L, E}, opts), g_cov = at::zeros({L, E, E}, opts);
+  at::Tensor g_mean = at::zeros({L, E_in}, opts), g_cov = at::zeros({L, E_in, E_in}, opts);
   at::Tensor g_X, g_il, g_lsf, g_beta;
   if (need_term_grad) {
-    g_X = at::zeros({Lt, n, E}, opts);
-    g_il = at::zeros({Lt, D, E}, opts);
+    g_X = at::zeros({Lt, n, E_in}, opts);
+    g_il = at::zeros({Lt, D, E_in}, opts);
     g_lsf = at::zeros({Lt, D}, opts);
     g_beta = at::zeros({Lt, D, n}, opts);
   }
@@ -385,6 +411,9 @@ std::vector<at::Tensor> se_moments_backward(
   AT_DISPATCH_FLOATING_TYPES(mean.scalar_type(), "se_moments_backward", [&] {
     using st = scalar_t;
     const st half = st(0.5);
+    dispatch_dim(E_in, [&](auto ec) {
+    constexpr int EC = decltype(ec)::value;
+    const int64_t E = EC > 0 ? EC : E_in, k = E + 1;
     auto entries = [&](int64_t l0, int64_t l1) {
     std::vector<st> nu(n * E), g_nu(n * E), g_il_l(D * E), g_lam(D * E), g_lsf_l(D),
         g_beta_l(D * n), gA(E * E), gB(E * E), work(E * E), g_w(E), g_T(E * E), g_p(E), lam_a(E),
@@ -449,6 +478,11 @@ std::vector<at::Tensor> se_moments_backward(
           }
           std::fill(g_T.begin(), g_T.end(), st(0));
           std::fill(g_w.begin(), g_w.end(), st(0));
+          for (int64_t e = 0; e < E; ++e) {  // T w, the same for every row
+            st sw = 0;
+            for (int64_t f = 0; f < E; ++f) sw += T[e * E + f] * w[f];
+            gv[e] = sw;
+          }
           st g_rho_sum = 0, g_s_sum = 0;
           st* g_lam_a = acc.g_lam.data() + a * E;
           st* g_lam_b = acc.g_lam.data() + bo * E;
@@ -464,15 +498,13 @@ std::vector<at::Tensor> se_moments_backward(
               bv[e] = lam_b[e] * nui[e];
             }
             for (int64_t e = 0; e < E; ++e) {
-              st sa = 0, sb = 0, sw = 0;
+              st sa = 0, sb = 0;
               for (int64_t f = 0; f < E; ++f) {
                 sa += T[e * E + f] * av[f];
                 sb += T[e * E + f] * bv[f];
-                sw += T[e * E + f] * w[f];
               }
               ta[e] = sa;   // T a_i
               tbv[e] = sb;  // T b_i
-              gv[e] = sw;   // T w (reused below)
             }
             // U_i = [T a_i, rho_i]: rho_i = c_a - 1/2 sum lam_a nu^2 + (a_i/2 - w)^T T a_i.
             for (int64_t e = 0; e < E; ++e) g_t[e] = gy * JU[i * k + e];  // d/d(T a_i)
@@ -513,7 +545,7 @@ std::vector<at::Tensor> se_moments_backward(
               gA[e * E + f] = -g_T[e * E + f] / pf;  // d/d(R~^-1)
             }
           }
-          spd_inverse_logdet_backward(Ri, gA.data(), g_logdet, E, gB.data(), work.data());
+          spd_inverse_logdet_backward<st, EC>(Ri, gA.data(), g_logdet, E, gB.data(), work.data());
           std::fill(g_p.begin(), g_p.end(), st(0));
           for (int64_t e = 0; e < E; ++e) {
             for (int64_t f = 0; f < E; ++f) {
@@ -622,7 +654,8 @@ std::vector<at::Tensor> se_moments_backward(
         }
         for (int64_t e = 0; e < E; ++e) g_il_a[e] += gfa[e * D + a] * vsum[e];
         g_lsf_l[a] += g_log_sum;
-        spd_inverse_logdet_backward(Bi, gA.data(), -half * g_log_sum, E, gB.data(), work.data());
+        spd_inverse_logdet_backward<st, EC>(Bi, gA.data(), -half * g_log_sum, E, gB.data(),
+                                          work.data());
         for (int64_t e = 0; e < E; ++e) {
           for (int64_t f = 0; f < E; ++f) {
             gS[e * E + f] += ila[e] * gB[e * E + f] * ila[f];
@@ -648,6 +681,7 @@ std::vector<at::Tensor> se_moments_backward(
     // Entries write their own slices, except the gradients of a GP shared by all of them.
     if (Lt == L || !need_term_grad) at::parallel_for(0, L, 1, entries);
     else entries(0, L);
+    });
   });
   auto or_empty = [&](const at::Tensor& t) { return t.defined() ? t : at::empty({0}, opts); };
   return {g_mean, g_cov, or_empty(g_X), or_empty(g_il), or_empty(g_lsf), or_empty(g_beta)};

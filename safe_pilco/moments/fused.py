@@ -334,6 +334,7 @@ def exp_bilinear_forward(
     need_s: bool,
     need_ba: bool,
     need_bb: bool,
+    sym_pairs: int = 0,
 ) -> tuple[Tensor, Tensor | None, Tensor | None, Tensor | None, Tensor | None, Tensor | None]:
     """Forward pass of ``_ExpBilinearSum`` by the fused kernel (which must be loadable).
 
@@ -343,7 +344,21 @@ def exp_bilinear_forward(
     Returns ``(y, jac_u, jac_v, col_sum, jac_ba, q_t_beta_a)``: ``y: (L, P)``, ``∂y/∂U: (L, P, n,
     k)``, ``∂y/∂V: (L, P, m, k)``, ``∂y/∂s: (L, P, m)``, ``∂y/∂β_a: (L, P, n)``, ``∂y/∂β_b: (L, P,
     m)``, each ``None`` unless its ``need_*`` flag is set.
+
+    ``sym_pairs``: the pairs ``p < sym_pairs`` have a symmetric ``G`` (``m == n``, ``U[i]·V[j] +
+    s[j]`` symmetric in ``i, j`` in exact arithmetic, ``beta_a == beta_b``, ``M`` symmetric), so the
+    kernel sweeps only half of each ``(n, n)`` block: half the exponentials and half of ``M``'s
+    memory traffic. Only with ``need_v``, ``need_ba`` and ``need_bb`` false. The caller vouches
+    for the symmetry; nothing checks it.
     """
+    n, m = U.shape[-2], V.shape[-2]
+    if not 0 <= sym_pairs <= U.shape[1]:
+        raise ValueError(f"sym_pairs must be in [0, P = {U.shape[1]}], got {sym_pairs}")
+    if sym_pairs and (n != m or need_v or need_ba or need_bb):
+        raise ValueError(
+            "sym_pairs > 0 needs square blocks (U: (L, P, n, k), V: (L, P, m, k) with m == n; got "
+            f"n = {n}, m = {m}) and only y, jac_u and col_sum (need_v, need_ba, need_bb false)"
+        )
     module = load_fused()
     if module is None:
         raise RuntimeError(f"fused kernel unavailable: {_reason}")
@@ -361,6 +376,7 @@ def exp_bilinear_forward(
         bool(need_ba),
         bool(need_bb),
         bool(need_s),
+        int(sym_pairs),
     )
     return (
         y,

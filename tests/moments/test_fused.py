@@ -150,6 +150,87 @@ def test_forward_outputs_match_torch_path_float32(kernel, row_isa, shape):
         _assert_close(g, w, dtype=torch.float32, name=name)
 
 
+def _symmetric_inputs(
+    L: int, P: int, n: int, k: int, psym: int, pd: int, seed: int = 0
+) -> tuple[torch.Tensor, ...]:
+    """``_inputs`` whose pairs ``p < psym`` have a symmetric ``G``: ``U[i] = [z_i C, h_i]``,
+    ``V[j] = [z_j, 1]``, ``s = h`` (so ``U[i]·V[j] + s[j] = z_i C z_j + h_i + h_j``, ``C``
+    symmetric), ``β_b = β_a`` and ``M`` symmetrised."""
+    U, V, s, ba, bb, M = _inputs(L, P, n, n, k, pd, "3d" if pd else None, seed=seed)
+    gen = torch.Generator().manual_seed(seed + 100)
+    z = torch.randn(L, psym, n, k - 1, generator=gen, dtype=DT) / k**0.5
+    C = torch.randn(L, psym, k - 1, k - 1, generator=gen, dtype=DT) / k**0.5
+    C = 0.5 * (C + C.transpose(-1, -2))
+    h = 0.5 * torch.randn(L, psym, n, generator=gen, dtype=DT)
+    U[:, :psym] = torch.cat([z @ C, h.unsqueeze(-1)], dim=-1)
+    V[:, :psym] = torch.cat([z, torch.ones_like(h).unsqueeze(-1)], dim=-1)
+    s[:, :psym] = h
+    bb[:, :psym] = ba[:, :psym]
+    if M is not None:
+        M = 0.5 * (M + M.transpose(-1, -2))
+    return U, V, s, ba, bb, M
+
+
+# (L, P, n, k, psym, Pd): fewer rows than a row block, several blocks and column chunks, the
+# generic k, all pairs symmetric or some, with and without M, split between threads.
+SYM_SHAPES = [
+    (1, 1, 5, 3, 1, 0),
+    (1, 3, 20, 6, 1, 1),
+    (3, 10, 37, 6, 4, 4),
+    (2, 3, 140, 6, 3, 2),
+    (1, 4, 150, 13, 2, 2),
+    (1, 3, 300, 6, 2, 3),
+    (2, 1, 400, 6, 1, 1),
+]
+
+
+@pytest.mark.parametrize("threads", [1, 3])
+@pytest.mark.parametrize(
+    "shape", SYM_SHAPES, ids=["L{}-P{}-n{}-k{}-sym{}-Pd{}".format(*s) for s in SYM_SHAPES]
+)
+def test_symmetric_pairs_match_torch_path(kernel, row_isa, shape, threads):
+    """``sym_pairs``: half the (n, n) sweep of the symmetric pairs gives the full sweep's y,
+    ∂y/∂U and ∂y/∂s (against the pure-torch path, which knows nothing of the symmetry)."""
+    L, P, n, k, psym, pd = shape
+    U, V, s, ba, bb, M = _symmetric_inputs(L, P, n, k, psym, pd)
+    for needs in [
+        (True, False, True, False, False),
+        (True, False, False, False, False),
+        (False,) * 5,
+    ]:
+        want = se._exp_bilinear_forward_torch(U, V, s, ba, bb, M, *needs)
+        with _threads(threads):
+            got = fused.exp_bilinear_forward(U, V, s, ba, bb, M, *needs, sym_pairs=psym)
+        for name, g, w in zip(OUTPUTS, got, want, strict=True):
+            assert (g is None) == (w is None), name
+            if w is not None:
+                _assert_close(g, w, name=f"{name} {needs}")
+
+
+def test_symmetric_pairs_use_half_the_sweep(kernel):
+    """On inputs that are not symmetric the half sweep differs from the full one (so the tests
+    above do exercise it), and it leaves the pairs from sym_pairs on as they were."""
+    U, V, s, ba, bb, M = _inputs(1, 2, 50, 50, 4, 1, "3d")
+    full = fused.exp_bilinear_forward(U, V, s, ba, bb, M, True, False, True, False, False)
+    half = fused.exp_bilinear_forward(
+        U, V, s, ba, bb, M, True, False, True, False, False, sym_pairs=1
+    )
+    for g, w in zip(half[:4:3] + half[1:2], full[:4:3] + full[1:2], strict=True):
+        assert not torch.allclose(g[:, 0], w[:, 0])
+        torch.testing.assert_close(g[:, 1], w[:, 1], rtol=1e-13, atol=0)
+
+
+def test_symmetric_pairs_bad_requests(kernel):
+    U, V, s, ba, bb, M = _inputs(1, 2, 6, 5, 3, 1, "3d")
+    with pytest.raises(ValueError, match="sym_pairs must be in"):
+        fused.exp_bilinear_forward(U, V, s, ba, bb, M, True, False, True, False, False, 3)
+    with pytest.raises(ValueError, match=r"m == n.*got n = 6, m = 5"):
+        fused.exp_bilinear_forward(U, V, s, ba, bb, M, True, False, True, False, False, 1)
+    U, V, s, ba, bb, M = _inputs(1, 2, 6, 6, 3, 1, "3d")
+    with pytest.raises(ValueError, match="need_v"):
+        fused.exp_bilinear_forward(U, V, s, ba, bb, M, True, True, True, False, False, 1)
+
+
 def _value_and_grads(args, M, grad_y, use_fused: bool) -> list[torch.Tensor]:
     """``y`` and the gradients of ``Σ grad_y ∘ y`` w.r.t. the inputs that require one."""
     leaves = [a.detach().clone().requires_grad_(a.requires_grad) for a in args]
