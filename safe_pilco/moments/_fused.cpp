@@ -206,11 +206,12 @@ void run_kernel(const at::Tensor& U, const at::Tensor& Vt, const at::Tensor& s,
   std::vector<int64_t> part_pair(ranges * 2, -1);
 
   // Range boundaries (global row indices) of equal work: rows [0, r) of a pair cost r m entries,
-  // or about r m - r (r - 1) / 2 for a symmetric one.
+  // or about r m - r (r - 1) / 2 for a symmetric one, whose entries cost ~1.4 times as much
+  // (the mirrored column accumulation; measured on the AVX-512 pass, one thread, n = 1000).
   auto is_sym = [&](int64_t pr) { return pr % P < psym; };
   auto work_rows = [&](int64_t pr, int64_t r) {
     const double dr = static_cast<double>(r), dm = static_cast<double>(m);
-    return is_sym(pr) ? dr * dm - 0.5 * dr * (dr - 1) : dr * dm;
+    return is_sym(pr) ? 1.4 * (dr * dm - 0.5 * dr * (dr - 1)) : dr * dm;
   };
   std::vector<double> pair_start(pairs + 1, 0.0);
   for (int64_t pr = 0; pr < pairs; ++pr) pair_start[pr + 1] = pair_start[pr] + work_rows(pr, n);

@@ -161,10 +161,11 @@ void pair_outputs(int64_t D, std::vector<int64_t>& ia, std::vector<int64_t>& ib)
   }
 }
 
-// Forward of one batch entry l: fills the step-1 results and the inputs of the (n, n) pass.
-// Returns false when a Cholesky factor does not exist.
+// Forward of one task of batch entry l: task < D fills the step-1 results of output a = task,
+// task >= D the inputs of the (n, n) pass of pair task - D (the tasks write disjoint slices, so
+// they run in parallel). Returns false when a Cholesky factor does not exist.
 template <typename scalar_t, int EC>
-bool forward_entry(const Sizes& z, const Inputs<scalar_t>& in, int64_t l,
+bool forward_entry(const Sizes& z, const Inputs<scalar_t>& in, int64_t l, int64_t task,
                    const std::vector<int64_t>& ia, const std::vector<int64_t>& ib,
                    scalar_t* mean_f, scalar_t* factor, scalar_t* tb, scalar_t* q, scalar_t* binv,
                    scalar_t* rinv, scalar_t* tmat, scalar_t* logdet_r, scalar_t* U, scalar_t* V,
@@ -184,7 +185,7 @@ bool forward_entry(const Sizes& z, const Inputs<scalar_t>& in, int64_t l,
     for (int64_t e = 0; e < E; ++e) nu[i * E + e] = X[i * E + e] - m[e];
 
   // Step 1: q_a, mean_f, Cov[x, f] = S factor.
-  for (int64_t a = 0; a < D; ++a) {
+  for (int64_t a = task; a < std::min(task + 1, D); ++a) {
     const scalar_t* ila = il + a * E;
     for (int64_t e = 0; e < E; ++e)
       for (int64_t f = 0; f < E; ++f)
@@ -216,7 +217,7 @@ bool forward_entry(const Sizes& z, const Inputs<scalar_t>& in, int64_t l,
   }
 
   // Step 2: per pair, T = R^-1 S, log|R| and the factors of the exponent.
-  for (int64_t pp = 0; pp < P; ++pp) {
+  for (int64_t pp = std::max<int64_t>(task - D, 0); pp < std::min(task - D + 1, P); ++pp) {
     const int64_t a = ia[pp], bo = ib[pp];
     for (int64_t e = 0; e < E; ++e) {
       lam_a[e] = il[a * E + e] * il[a * E + e];
@@ -320,26 +321,30 @@ std::vector<at::Tensor> se_moments_forward(const at::Tensor& mean, const at::Ten
   at::Tensor xref = X.mean(1);  // (Lt, E)
   std::vector<int64_t> ia, ib;
   pair_outputs(D, ia, ib);
-  std::vector<char> ok_entry(L, 1);
+  std::vector<char> ok_task(L * (D + P), 1);
   AT_DISPATCH_FLOATING_TYPES(dtype, "se_moments_forward", [&] {
     Inputs<scalar_t> in{mean.data_ptr<scalar_t>(), cov.data_ptr<scalar_t>(),
                         X.data_ptr<scalar_t>(),    il.data_ptr<scalar_t>(),
                         lsf.data_ptr<scalar_t>(),  beta.data_ptr<scalar_t>(),
                         xref.data_ptr<scalar_t>(), latent};
     Sizes z{L, Lt, n, E, D, P};
-    // The batch entries are independent (each writes its own slices; with one shared GP only
-    // entry 0 writes V, BA, BB): split between threads.
+    // The tasks (batch entry, output or pair) are independent (each writes its own slices; with
+    // one shared GP only entry 0 writes V, BA, BB): split between threads when each thread gets
+    // enough rows.
+    const int64_t tasks = D + P;
     dispatch_dim(E, [&](auto ec) {
     constexpr int EC = decltype(ec)::value;
-    at::parallel_for(0, L, 1, [&](int64_t l0, int64_t l1) {
+    const int64_t grain = std::max<int64_t>(1, 2048 / std::max<int64_t>(n, 1));
+    at::parallel_for(0, L * tasks, grain, [&](int64_t t0, int64_t t1) {
     std::vector<scalar_t> bscratch(2 * P * n);
-    for (int64_t l = l0; l < l1; ++l) {
+    for (int64_t lt_task = t0; lt_task < t1; ++lt_task) {
+      const int64_t l = lt_task / tasks, task = lt_task % tasks;
       const int64_t lt = Lt == 1 ? 0 : l;
       const bool own = Lt > 1 || l == 0;  // this entry writes V, BA, BB of its GP
       scalar_t* ba = own ? BA.data_ptr<scalar_t>() + lt * P * n : bscratch.data();
       scalar_t* bb = own ? BB.data_ptr<scalar_t>() + lt * P * n : bscratch.data() + P * n;
-      ok_entry[l] = forward_entry<scalar_t, EC>(
-          z, in, l, ia, ib, mean_f.data_ptr<scalar_t>() + l * D,
+      ok_task[lt_task] = forward_entry<scalar_t, EC>(
+          z, in, l, task, ia, ib, mean_f.data_ptr<scalar_t>() + l * D,
           factor.data_ptr<scalar_t>() + l * E * D, tb.data_ptr<scalar_t>() + l * D * n * E,
           q.data_ptr<scalar_t>() + l * D * n, binv.data_ptr<scalar_t>() + l * D * E * E,
           rinv.data_ptr<scalar_t>() + l * P * E * E, tmat.data_ptr<scalar_t>() + l * P * E * E,
@@ -350,7 +355,7 @@ std::vector<at::Tensor> se_moments_forward(const at::Tensor& mean, const at::Ten
     });
     });
   });
-  const bool ok = std::all_of(ok_entry.begin(), ok_entry.end(), [](char c) { return c != 0; });
+  const bool ok = std::all_of(ok_task.begin(), ok_task.end(), [](char c) { return c != 0; });
   TORCH_CHECK(ok, "se_moments_forward: cholesky failed (the input covariance is not positive "
                   "semi-definite or not finite)");
   const at::Tensor Ve = V.expand({L, P, n, k}), BAe = BA.expand({L, P, n});
