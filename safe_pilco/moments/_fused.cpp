@@ -166,14 +166,14 @@ template <typename scalar_t>
 void run_kernel(const at::Tensor& U, const at::Tensor& Vt, const at::Tensor& s,
                 const at::Tensor& beta_a, const at::Tensor& beta_b, const at::Tensor& M,
                 int64_t pd, int64_t psym, at::Tensor& y, at::Tensor& jac_u, at::Tensor& jvt,
-                at::Tensor& jmt, at::Tensor& col_sum, at::Tensor& jac_ba, at::Tensor& qtb) {
+                at::Tensor& col_sum, at::Tensor& jac_ba, at::Tensor& qtb) {
   const int64_t L = U.size(0), P = U.size(1), n = U.size(2), k = U.size(3);
   const int64_t m = Vt.size(3);
   const int64_t pairs = L * P;
   const int64_t rows = pairs * n;
   const bool need_u = jac_u.defined(), need_v = jvt.defined(), need_s = col_sum.defined();
   const bool need_ba = jac_ba.defined(), need_bb = qtb.defined();
-  const bool need_m = jmt.defined();  // symmetric pairs with need_u
+  const bool need_m = need_u && psym > 0;  // the mirrored part of dy/dU of symmetric pairs
   const int64_t col_width =
       (need_s ? m : 0) + (need_bb ? m : 0) + (need_v ? k * m : 0) + (need_m ? k * m : 0);
 
@@ -189,7 +189,10 @@ void run_kernel(const at::Tensor& U, const at::Tensor& Vt, const at::Tensor& s,
   scalar_t* py = y.data_ptr<scalar_t>();
   scalar_t* pju = need_u ? jac_u.data_ptr<scalar_t>() : nullptr;
   scalar_t* pjvt = need_v ? jvt.data_ptr<scalar_t>() : nullptr;
-  scalar_t* pjmt = need_m ? jmt.data_ptr<scalar_t>() : nullptr;  // (L, psym, k, m)
+  // (L, psym, k, m), added to jac_u after the parallel section (a plain buffer: at small n a
+  // tensor and a torch add_ would cost more than the pass).
+  std::vector<scalar_t> jmt(need_m ? L * psym * k * m : 0, scalar_t(0));
+  scalar_t* pjmt = need_m ? jmt.data() : nullptr;
   scalar_t* pcol = need_s ? col_sum.data_ptr<scalar_t>() : nullptr;
   scalar_t* pjba = need_ba ? jac_ba.data_ptr<scalar_t>() : nullptr;
   scalar_t* pqtb = need_bb ? qtb.data_ptr<scalar_t>() : nullptr;
@@ -292,6 +295,15 @@ void run_kernel(const at::Tensor& U, const at::Tensor& Vt, const at::Tensor& s,
     if (need_v) add(pjvt + pr * k * m, k * m);
     if (need_m && is_sym(pr)) add(pjmt + ((pr / P) * psym + pr % P) * k * m, k * m);
   }
+  if (need_m) {  // jac_u[l, p, i, c] += jmt[l, p, c, i]
+    for (int64_t l = 0; l < L; ++l)
+      for (int64_t p = 0; p < psym; ++p) {
+        scalar_t* ju = pju + (l * P + p) * n * k;
+        const scalar_t* jm = pjmt + (l * psym + p) * k * m;
+        for (int64_t i = 0; i < n; ++i)
+          for (int64_t c = 0; c < k; ++c) ju[i * k + c] += jm[c * m + i];
+      }
+  }
 }
 
 }  // namespace
@@ -344,20 +356,17 @@ exp_bilinear_forward(const at::Tensor& U_in, const at::Tensor& V_in, const at::T
   at::Tensor y = at::zeros({L, P}, opts);
   at::Tensor jac_u = need_u ? at::empty({L, P, n, k}, opts) : at::Tensor();
   at::Tensor jvt = need_v ? at::zeros({L, P, k, m}, opts) : at::Tensor();
-  at::Tensor jmt = need_u && psym > 0 ? at::zeros({L, psym, k, m}, opts) : at::Tensor();
   at::Tensor col_sum = need_s ? at::zeros({L, P, m}, opts) : at::Tensor();
   at::Tensor jac_ba = need_ba ? at::empty({L, P, n}, opts) : at::Tensor();
   at::Tensor qtb = need_bb ? at::zeros({L, P, m}, opts) : at::Tensor();
   if (L * P * n * m > 0) {
     AT_DISPATCH_FLOATING_TYPES(dtype, "exp_bilinear_forward", [&] {
-      run_kernel<scalar_t>(U, Vt, s, ba, bb, M, pd, psym, y, jac_u, jvt, jmt, col_sum, jac_ba,
-                           qtb);
+      run_kernel<scalar_t>(U, Vt, s, ba, bb, M, pd, psym, y, jac_u, jvt, col_sum, jac_ba, qtb);
     });
   } else {
     if (need_u) jac_u.zero_();
     if (need_ba) jac_ba.zero_();
   }
-  if (jmt.defined() && L * n * m > 0) jac_u.narrow(1, 0, psym).add_(jmt.transpose(-1, -2));
   at::Tensor jac_v = need_v ? jvt.transpose(-1, -2).contiguous() : at::empty({0}, opts);
   auto or_empty = [&](const at::Tensor& t) { return t.defined() ? t : at::empty({0}, opts); };
   return {y, or_empty(jac_u), jac_v, or_empty(col_sum), or_empty(jac_ba), or_empty(qtb)};

@@ -318,7 +318,18 @@ std::vector<at::Tensor> se_moments_forward(const at::Tensor& mean, const at::Ten
   // V depends on the GP only: one copy when the GP is shared (expanded for the kernel).
   at::Tensor V = at::empty({Lt, P, n, k}, opts);
   at::Tensor BA = at::empty({Lt, P, n}, opts), BB = at::empty({Lt, P, n}, opts);
-  at::Tensor xref = X.mean(1);  // (Lt, E)
+  at::Tensor xref = at::empty({Lt, E}, opts);  // (Lt, E) the mean of X (a loop: a torch
+  AT_DISPATCH_FLOATING_TYPES(dtype, "se_moments_xref", [&] {  // mean costs ~10 us per call)
+    const scalar_t* px = X.data_ptr<scalar_t>();
+    scalar_t* pr = xref.data_ptr<scalar_t>();
+    for (int64_t l = 0; l < Lt; ++l) {
+      for (int64_t e = 0; e < E; ++e) {
+        scalar_t sum = 0;
+        for (int64_t i = 0; i < n; ++i) sum += px[(l * n + i) * E + e];
+        pr[l * E + e] = n > 0 ? sum / static_cast<scalar_t>(n) : scalar_t(0);
+      }
+    }
+  });
   std::vector<int64_t> ia, ib;
   pair_outputs(D, ia, ib);
   std::vector<char> ok_task(L * (D + P), 1);
