@@ -12,7 +12,8 @@
 //   q_t_beta_a = dy/dbeta_b = Q^T beta_a   (L, P, m)      when need_bb
 // (the ones not needed are returned as empty tensors), never storing an (n, m) block: the rows
 // are taken in blocks of kRows, each block sweeps the columns in chunks of kChunk that stay in L1
-// (exponent, exp, then every accumulation), row by row.
+// (exponent, exp, then the row accumulations, row by row; the column accumulations once per block
+// and chunk).
 //
 // Symmetric pairs: the caller may declare the pairs p < sym_pairs symmetric (m == n, U[i] . V[j] +
 // s[j] = U[j] . V[i] + s[i] in exact arithmetic, beta_a = beta_b and M symmetric: the diagonal

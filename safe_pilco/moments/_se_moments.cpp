@@ -166,7 +166,8 @@ void pair_outputs(int64_t D, std::vector<int64_t>& ia, std::vector<int64_t>& ib)
 // they run in parallel). Returns false when a Cholesky factor does not exist.
 template <typename scalar_t, int EC>
 bool forward_entry(const Sizes& z, const Inputs<scalar_t>& in, int64_t l, int64_t task,
-                   const std::vector<int64_t>& ia, const std::vector<int64_t>& ib,
+                   const scalar_t* nu, const std::vector<int64_t>& ia,
+                   const std::vector<int64_t>& ib,
                    scalar_t* mean_f, scalar_t* factor, scalar_t* tb, scalar_t* q, scalar_t* binv,
                    scalar_t* rinv, scalar_t* tmat, scalar_t* logdet_r, scalar_t* U, scalar_t* V,
                    scalar_t* s, scalar_t* BA, scalar_t* BB, bool need_v_const) {
@@ -179,10 +180,8 @@ bool forward_entry(const Sizes& z, const Inputs<scalar_t>& in, int64_t l, int64_
   const scalar_t* lsf = in.lsf + lt * D;
   const scalar_t* beta = in.beta + lt * D * n;
   const scalar_t* xref = in.xref + lt * E;
-  std::vector<scalar_t> nu(n * E), A(E * E), work(2 * E * E), nut(E), lam_a(E), lam_b(E), p(E),
-      w(E), ta(E), b(E), tb_row(E);
-  for (int64_t i = 0; i < n; ++i)
-    for (int64_t e = 0; e < E; ++e) nu[i * E + e] = X[i * E + e] - m[e];
+  std::vector<scalar_t> A(E * E), work(2 * E * E), nut(E), lam_a(E), lam_b(E), p(E), w(E), ta(E),
+      b(E), tb_row(E);
 
   // Step 1: q_a, mean_f, Cov[x, f] = S factor.
   for (int64_t a = task; a < std::min(task + 1, D); ++a) {
@@ -241,7 +240,7 @@ bool forward_entry(const Sizes& z, const Inputs<scalar_t>& in, int64_t l, int64_
     scalar_t* Vp = V + pp * n * k;
     const scalar_t c_a = lsf[a] - scalar_t(0.5) * logdet, c_b = lsf[bo];
     for (int64_t i = 0; i < n; ++i) {
-      const scalar_t* nui = nu.data() + i * E;
+      const scalar_t* nui = nu + i * E;
       scalar_t kern_a = 0, kern_b = 0;
       for (int64_t e = 0; e < E; ++e) {
         nut[e] = lam_a[e] * nui[e];  // a_i
@@ -343,6 +342,13 @@ std::vector<at::Tensor> se_moments_forward(const at::Tensor& mean, const at::Ten
     // one shared GP only entry 0 writes V, BA, BB): split between threads when each thread gets
     // enough rows.
     const int64_t tasks = D + P;
+    std::vector<scalar_t> nu(L * n * E);  // nu = X - m of every entry, shared by its tasks
+    for (int64_t l = 0; l < L; ++l) {
+      const scalar_t* Xl = in.X + (Lt == 1 ? 0 : l) * n * E;
+      const scalar_t* ml = in.mean + l * E;
+      for (int64_t i = 0; i < n; ++i)
+        for (int64_t e = 0; e < E; ++e) nu[(l * n + i) * E + e] = Xl[i * E + e] - ml[e];
+    }
     dispatch_dim(E, [&](auto ec) {
     constexpr int EC = decltype(ec)::value;
     const int64_t grain = std::max<int64_t>(1, 2048 / std::max<int64_t>(n, 1));
@@ -355,7 +361,7 @@ std::vector<at::Tensor> se_moments_forward(const at::Tensor& mean, const at::Ten
       scalar_t* ba = own ? BA.data_ptr<scalar_t>() + lt * P * n : bscratch.data();
       scalar_t* bb = own ? BB.data_ptr<scalar_t>() + lt * P * n : bscratch.data() + P * n;
       ok_task[lt_task] = forward_entry<scalar_t, EC>(
-          z, in, l, task, ia, ib, mean_f.data_ptr<scalar_t>() + l * D,
+          z, in, l, task, nu.data() + l * n * E, ia, ib, mean_f.data_ptr<scalar_t>() + l * D,
           factor.data_ptr<scalar_t>() + l * E * D, tb.data_ptr<scalar_t>() + l * D * n * E,
           q.data_ptr<scalar_t>() + l * D * n, binv.data_ptr<scalar_t>() + l * D * E * E,
           rinv.data_ptr<scalar_t>() + l * P * E * E, tmat.data_ptr<scalar_t>() + l * P * E * E,
