@@ -213,6 +213,8 @@ void run_kernel(const at::Tensor& U, const at::Tensor& Vt, const at::Tensor& s,
   // or about r m - r (r - 1) / 2 for a symmetric one, whose entries cost ~1.4 times as much
   // (the mirrored column accumulation; measured on the AVX-512 pass, one thread, n = 1000).
   auto is_sym = [&](int64_t pr) { return pr % P < psym; };
+  // The (k, m) mirror buffer of a symmetric pair pr.
+  auto jmt_of = [&](int64_t pr) { return pjmt + ((pr / P) * psym + pr % P) * k * m; };
   auto work_rows = [&](int64_t pr, int64_t r) {
     const double dr = static_cast<double>(r), dm = static_cast<double>(m);
     return is_sym(pr) ? 1.4 * (dr * dm - 0.5 * dr * (dr - 1)) : dr * dm;
@@ -261,12 +263,11 @@ void run_kernel(const at::Tensor& U, const at::Tensor& Vt, const at::Tensor& s,
         const PairData<scalar_t> d = pair_data(pr);
         ColumnAcc<scalar_t> acc{nullptr, nullptr, nullptr, nullptr};
         const bool mirror = need_m && d.sym;
-        const int64_t pm = (pr / P) * psym + pr % P;  // index into jmt
         if (r0 == 0 && r1 == n) {  // whole pair in this range: accumulate in place
           acc.col = need_s ? pcol + pr * m : nullptr;
           acc.qtb = need_bb ? pqtb + pr * m : nullptr;
           acc.jvt = need_v ? pjvt + pr * k * m : nullptr;
-          acc.jmt = mirror ? pjmt + pm * k * m : nullptr;
+          acc.jmt = mirror ? jmt_of(pr) : nullptr;
           py[pr] = row_fn(d, acc, k, m, r0, r1);
         } else {  // cut pair: slot 0 if it is this range's first pair, else slot 1
           const int64_t slot = 2 * t + (pr == start / n ? 0 : 1);
@@ -294,13 +295,13 @@ void run_kernel(const at::Tensor& U, const at::Tensor& Vt, const at::Tensor& s,
     if (need_s) add(pcol + pr * m, m);
     if (need_bb) add(pqtb + pr * m, m);
     if (need_v) add(pjvt + pr * k * m, k * m);
-    if (need_m && is_sym(pr)) add(pjmt + ((pr / P) * psym + pr % P) * k * m, k * m);
+    if (need_m && is_sym(pr)) add(jmt_of(pr), k * m);
   }
   if (need_m) {  // jac_u[l, p, i, c] += jmt[l, p, c, i]
     for (int64_t l = 0; l < L; ++l)
       for (int64_t p = 0; p < psym; ++p) {
         scalar_t* ju = pju + (l * P + p) * n * k;
-        const scalar_t* jm = pjmt + (l * psym + p) * k * m;
+        const scalar_t* jm = jmt_of(l * P + p);
         for (int64_t i = 0; i < n; ++i)
           for (int64_t c = 0; c < k; ++c) ju[i * k + c] += jm[c * m + i];
       }
