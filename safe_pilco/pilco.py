@@ -56,19 +56,18 @@ def propagate_step(
         4. ``m_t = m + μ_Δ``, ``S_t = S + Σ_Δ + Cov[x, Δ] + Cov[x, Δ]ᵀ`` (symmetrised, and made
            positive semi-definite by :func:`psd_guard` if round-off broke it).
 
-    Without features, with an RBF controller and an SE GP on CPU, steps 2–4 run as one fused C++
-    operation with a hand-derived backward
-    (:func:`~safe_pilco.moments.fused_step.fused_propagate_step`); this composed path is the
-    reference it is tested against and the fallback everywhere else.
+    With an RBF controller and an SE GP on CPU, steps 1–4 run as one fused C++ operation with a
+    hand-derived backward (:func:`~safe_pilco.moments.fused_step.fused_propagate_step`); this
+    composed path is the reference it is tested against and the fallback everywhere else.
     """
+    spec = getattr(controller_moments, "se_step_spec", None)
+    if spec is not None:  # RBF network + SE GP: one fused operation where it applies
+        ctrl_terms, amplitude, kind = spec(mean)
+        fused = fused_propagate_step(mean, cov, ctrl_terms, amplitude, kind, model_terms, features)
+        if fused is not None:
+            m_next, s_next, bad = fused
+            return m_next, psd_guard(s_next) if bool(bad.any()) else s_next
     if features is None or features.is_identity:
-        spec = getattr(controller_moments, "se_step_spec", None)
-        if spec is not None:  # RBF network + SE GP: one fused operation where it applies
-            ctrl_terms, amplitude, kind = spec(mean)
-            fused = fused_propagate_step(mean, cov, ctrl_terms, amplitude, kind, model_terms)
-            if fused is not None:
-                m_next, s_next, bad = fused
-                return m_next, psd_guard(s_next) if bool(bad.any()) else s_next
         m_u, s_u, c_u = controller_moments(mean, cov)
         c_xu = torch.matmul(cov, c_u)
         joint_mean = torch.cat([mean, m_u], dim=-1)
@@ -267,8 +266,8 @@ class PILCO:
             ``(R, ..., T+1, D)`` and ``(R, ..., T+1, D, D)``. Raises :class:`NumericalError` if the
             prediction is not finite.
 
-        Where :func:`~safe_pilco.moments.fused_step.fused_rollout` applies (no state features,
-        an RBF controller, an SE GP, CPU) the ``T`` steps are one C++ operation and one autograd
+        Where :func:`~safe_pilco.moments.fused_step.fused_rollout` applies (an RBF controller,
+        an SE GP, CPU; with or without state features) the ``T`` steps are one C++ operation and one autograd
         node; otherwise, or when a step's covariance needed :func:`psd_guard`, they are
         :func:`propagate_step` in a loop.
         """
@@ -313,16 +312,18 @@ class PILCO:
         steps: int,
     ) -> tuple[Tensor, Tensor] | None:
         """:meth:`propagate` as one fused operation
-        (:func:`~safe_pilco.moments.fused_step.fused_rollout`) where it applies: no state
-        features, an RBF controller, an SE GP, CPU float32/float64 and the kernel built. ``None``
+        (:func:`~safe_pilco.moments.fused_step.fused_rollout`) where it applies: an RBF
+        controller, an SE GP, CPU float32/float64 and the kernel built. ``None``
         otherwise, and also when a step's covariance needed :func:`psd_guard` (the per-step
         path then redoes the propagation and applies it)."""
         spec = getattr(controller_moments, "se_step_spec", None)
-        if spec is None or not self.features.is_identity:
+        if spec is None:
             return None
         ctrl_terms, amplitude, kind = spec(mean)
         try:
-            out = fused_rollout(mean, cov, ctrl_terms, amplitude, kind, model_terms, steps)
+            out = fused_rollout(
+                mean, cov, ctrl_terms, amplitude, kind, model_terms, steps, self.features
+            )
         except torch.linalg.LinAlgError as exc:
             raise NumericalError(f"PILCO.propagate: {exc}") from exc
         if out is None:

@@ -28,6 +28,7 @@
 #include <cstdint>
 #include <limits>
 #include <tuple>
+#include <utility>
 #include <vector>
 
 // From _fused.cpp.
@@ -710,13 +711,18 @@ std::vector<at::Tensor> se_moments_backward(
 }
 
 // ---------------------------------------------------------------------------------------------
-// One whole PILCO propagation step (safe_pilco.pilco.propagate_step without state features) for
-// an SE-ARD (RBF-network) controller with optional sine saturation and an SE-ARD GP model:
-//   1. (mu~, S~, C~) = se_moments(m, S; controller)          pre-squash action, Cov[x, u~] = S C~
+// One whole PILCO propagation step (safe_pilco.pilco.propagate_step) for an SE-ARD (RBF-network)
+// controller with optional sine saturation and an SE-ARD GP model, with state features
+// phi = [x, sin th, cos th] (th = x[angles], K angles, Dp = D + 2K features; without angles
+// phi = x), of which the controller reads phi[pol] (Pn) and the model [phi[mod], u] (E = Mn + F):
+//   0. (mp, Sp, Cx) = trig moments of x ~ N(m, S): E[phi], Cov[phi], Cov[x, phi] (trig.py)
+//   1. (mu~, S~, C~) = se_moments(mp[pol], Sp[pol, pol]; controller), Cov[phi_pol, u~] = . C~
 //   2. squash: u = e o sin(u~) ("sin") or e o (9 sin u~ + sin 3u~) / 8 ("sat"), or none:
 //      (mu_u, S_u, dgain) exact for u~ ~ N(mu~, S~); C_u = C~ diag(dgain)
-//   3. joint z = [x, u]: mean [m, mu_u], cov Z = [[S, S C_u], [(S C_u)^T, S_u]]
-//   4. (mu_d, S_d, C_d) = se_moments(z; model), Cov[x, Delta] = Z[:D, :] C_d
+//   3. joint z = [phi[mod], u]: mean [mp[mod], mu_u],
+//      cov Z = [[Sp[mod, mod], Sp[mod, pol] C_u], [(.)^T, S_u]]
+//   4. (mu_d, S_d, C_d) = se_moments(z; model); Cov[x, z] = Cxz = [Cx[:, mod], Cx[:, pol] C_u]
+//      and Cov[x, Delta] = Cxz C_d (without features Cxz = Z[:D, :], the exact state rows)
 //   5. m' = m + mu_d, S' = sym(S + S_d + Cov[x, Delta] + Cov[x, Delta]^T)
 // The backward pass runs these steps in reverse, with se_moments_backward for 1 and 4.
 namespace {
@@ -860,58 +866,248 @@ void squash_backward(int kind, const st* amp, const st* mu, const st* C, int64_t
 
 }  // namespace
 
+namespace {
+
+// Which state features a step reads (safe_pilco.features.StateFeatures): the angle indices into
+// x, and the indices into phi = [x, sin th, cos th] read by the controller and by the model.
+struct StepFeatures {
+  std::vector<int64_t> angles, pol, mod;
+  int64_t D = 0, Dp = 0;
+  bool no_angles = true;  // phi = x
+  bool pol_all = true;    // pol = 0..Dp-1: the controller reads all of phi
+
+  StepFeatures(int64_t D_, std::vector<int64_t> angles_, std::vector<int64_t> pol_,
+               std::vector<int64_t> mod_)
+      : angles(std::move(angles_)), pol(std::move(pol_)), mod(std::move(mod_)), D(D_) {
+    Dp = D + 2 * static_cast<int64_t>(angles.size());
+    for (int64_t a : angles) TORCH_CHECK(a >= 0 && a < D, "angles: indices into the state");
+    for (const auto* dims : {&pol, &mod}) {
+      TORCH_CHECK(!dims->empty(), "policy and model dims must not be empty");
+      for (int64_t i : *dims) TORCH_CHECK(i >= 0 && i < Dp, "feature dims: indices into phi");
+    }
+    no_angles = angles.empty();
+    pol_all = static_cast<int64_t>(pol.size()) == Dp;
+    for (int64_t i = 0; pol_all && i < Dp; ++i) pol_all = pol[i] == i;
+  }
+};
+
+// Moments of phi = [x, sin th, cos th] for x ~ N(m, S) (D dims; trig.py's trig_moments, whose
+// entries it reads and writes alike): mp (Dp), Sp (Dp x Dp), Cx = Cov[x, phi] (D x Dp).
+template <typename st>
+void trig_forward(const st* m, const st* S, int64_t D, const std::vector<int64_t>& A, st* mp,
+                  st* Sp, st* Cx) {
+  const int64_t K = static_cast<int64_t>(A.size()), Dp = D + 2 * K;
+  std::vector<st> es(K), ec(K);
+  for (int64_t i = 0; i < K; ++i) {
+    const st damp = std::exp(-st(0.5) * S[A[i] * D + A[i]]);
+    es[i] = damp * std::sin(m[A[i]]);
+    ec[i] = damp * std::cos(m[A[i]]);
+  }
+  for (int64_t d = 0; d < D; ++d) mp[d] = m[d];
+  for (int64_t i = 0; i < K; ++i) {
+    mp[D + i] = es[i];
+    mp[D + K + i] = ec[i];
+  }
+  for (int64_t r = 0; r < D; ++r) {
+    for (int64_t c = 0; c < D; ++c) Sp[r * Dp + c] = Cx[r * Dp + c] = S[r * D + c];
+    for (int64_t i = 0; i < K; ++i) {
+      const st s = S[r * D + A[i]];  // Stein: Cov[x, sin th] = S[:, th] E[cos th], ...
+      Sp[r * Dp + D + i] = Sp[(D + i) * Dp + r] = Cx[r * Dp + D + i] = s * ec[i];
+      Sp[r * Dp + D + K + i] = Sp[(D + K + i) * Dp + r] = Cx[r * Dp + D + K + i] = -s * es[i];
+    }
+  }
+  for (int64_t i = 0; i < K; ++i)
+    for (int64_t j = 0; j < K; ++j) {
+      const st vs = S[A[i] * D + A[i]] + S[A[j] * D + A[j]], c = S[A[i] * D + A[j]];
+      const st em = std::exp(-st(0.5) * vs + c), ep = std::exp(-st(0.5) * vs - c);
+      const st dif = m[A[i]] - m[A[j]], tot = m[A[i]] + m[A[j]];
+      Sp[(D + i) * Dp + D + j] = st(0.5) * (em * std::cos(dif) - ep * std::cos(tot)) - es[i] * es[j];
+      Sp[(D + K + i) * Dp + D + K + j] =
+          st(0.5) * (em * std::cos(dif) + ep * std::cos(tot)) - ec[i] * ec[j];
+      Sp[(D + i) * Dp + D + K + j] = Sp[(D + K + j) * Dp + D + i] =
+          st(0.5) * (ep * std::sin(tot) + em * std::sin(dif)) - es[i] * ec[j];
+    }
+}
+
+// Adds to gm (D), gS (D x D) the vector-Jacobian product of trig_forward with the gradients gmp
+// (Dp), gSp (Dp x Dp) and gCx (D x Dp) of its outputs (each entry of S as read: no symmetrising).
+template <typename st>
+void trig_backward(const st* m, const st* S, int64_t D, const std::vector<int64_t>& A,
+                   const st* gmp, const st* gSp, const st* gCx, st* gm, st* gS) {
+  const int64_t K = static_cast<int64_t>(A.size()), Dp = D + 2 * K;
+  for (int64_t d = 0; d < D; ++d) gm[d] += gmp[d];
+  for (int64_t r = 0; r < D; ++r)
+    for (int64_t c = 0; c < D; ++c) gS[r * D + c] += gSp[r * Dp + c] + gCx[r * Dp + c];
+  if (K == 0) return;
+  std::vector<st> es(K), ec(K), g_es(K), g_ec(K);
+  for (int64_t i = 0; i < K; ++i) {
+    const st damp = std::exp(-st(0.5) * S[A[i] * D + A[i]]);
+    es[i] = damp * std::sin(m[A[i]]);
+    ec[i] = damp * std::cos(m[A[i]]);
+    g_es[i] = gmp[D + i];
+    g_ec[i] = gmp[D + K + i];
+  }
+  // The blocks S[:, th] E[cos th] and -S[:, th] E[sin th] (twice in Sp, once in Cx).
+  for (int64_t i = 0; i < K; ++i)
+    for (int64_t r = 0; r < D; ++r) {
+      const st hs = gSp[r * Dp + D + i] + gSp[(D + i) * Dp + r] + gCx[r * Dp + D + i];
+      const st hc = gSp[r * Dp + D + K + i] + gSp[(D + K + i) * Dp + r] + gCx[r * Dp + D + K + i];
+      const st s = S[r * D + A[i]];
+      gS[r * D + A[i]] += hs * ec[i] - hc * es[i];
+      g_ec[i] += s * hs;
+      g_es[i] -= s * hc;
+    }
+  // The trigonometric block: second moments minus products of the means.
+  for (int64_t i = 0; i < K; ++i)
+    for (int64_t j = 0; j < K; ++j) {
+      const st Gss = gSp[(D + i) * Dp + D + j], Gcc = gSp[(D + K + i) * Dp + D + K + j];
+      const st Gsc = gSp[(D + i) * Dp + D + K + j] + gSp[(D + K + j) * Dp + D + i];
+      g_es[i] -= Gss * es[j] + Gsc * ec[j];
+      g_es[j] -= Gss * es[i];
+      g_ec[i] -= Gcc * ec[j];
+      g_ec[j] -= Gcc * ec[i] + Gsc * es[i];
+      const st vs = S[A[i] * D + A[i]] + S[A[j] * D + A[j]], c = S[A[i] * D + A[j]];
+      const st em = std::exp(-st(0.5) * vs + c), ep = std::exp(-st(0.5) * vs - c);
+      const st dif = m[A[i]] - m[A[j]], tot = m[A[i]] + m[A[j]];
+      const st cd = std::cos(dif), sd = std::sin(dif), ct = std::cos(tot), stt = std::sin(tot);
+      const st g_em = st(0.5) * ((Gss + Gcc) * cd + Gsc * sd);
+      const st g_ep = st(0.5) * ((Gcc - Gss) * ct + Gsc * stt);
+      const st g_dif = st(0.5) * em * (Gsc * cd - (Gss + Gcc) * sd);
+      const st g_tot = st(0.5) * ep * ((Gss - Gcc) * stt + Gsc * ct);
+      gm[A[i]] += g_dif + g_tot;
+      gm[A[j]] += g_tot - g_dif;
+      const st a = g_em * em, b = g_ep * ep;  // d em / d c = em, d ep / d c = -ep
+      gS[A[i] * D + A[j]] += a - b;
+      gS[A[i] * D + A[i]] -= st(0.5) * (a + b);
+      gS[A[j] * D + A[j]] -= st(0.5) * (a + b);
+    }
+  // E[sin th] = e^{-v/2} sin m, E[cos th] = e^{-v/2} cos m.
+  for (int64_t i = 0; i < K; ++i) {
+    gm[A[i]] += g_es[i] * ec[i] - g_ec[i] * es[i];
+    gS[A[i] * D + A[i]] -= st(0.5) * (g_es[i] * es[i] + g_ec[i] * ec[i]);
+  }
+}
+
+// (L, k) mean and (L, k, k) cov of the coordinates dims of (L, Dp) mp and (L, Dp, Dp) Sp.
+template <typename st>
+void gather_marginal(const at::Tensor& mp, const at::Tensor& Sp, const std::vector<int64_t>& dims,
+                     at::Tensor& mo, at::Tensor& So) {
+  const int64_t L = mp.size(0), Dp = mp.size(1), k = static_cast<int64_t>(dims.size());
+  const st* pm = mp.data_ptr<st>();
+  const st* pS = Sp.data_ptr<st>();
+  st* om = mo.data_ptr<st>();
+  st* oS = So.data_ptr<st>();
+  for (int64_t l = 0; l < L; ++l)
+    for (int64_t i = 0; i < k; ++i) {
+      om[l * k + i] = pm[l * Dp + dims[i]];
+      for (int64_t j = 0; j < k; ++j)
+        oS[(l * k + i) * k + j] = pS[(l * Dp + dims[i]) * Dp + dims[j]];
+    }
+}
+
+// Positions of pilco_step_forward's saved tensors (its output from index 3 on): 13 of the step,
+// then the 11 of the controller's and the 11 of the model's se_moments_forward, then mean_f.
+enum StepSaved : int {
+  kUMeanT, kUCovT, kCT, kDGain, kCU, kZMean, kZ, kCD, kCxz, kPolMean, kPolCov, kPhiCov, kCx,
+  kCtrlSaved, kModelSaved = kCtrlSaved + 11, kModelMean = kModelSaved + 11, kNumSaved
+};
+
+}  // namespace
+
 // Forward of the step. Returns {m', S', bad (L,) int8: S' has no Cholesky factor, then the saved
-// tensors: u_mean~ (L,F), u_cov~ (L,F,F), C~ (L,D,F), dgain (L,F), C_u (L,D,F), z_mean (L,E),
-// Z (L,E,E), C_d (L,E,D), 11 controller and 11 model tensors of se_moments_forward}.
+// tensors in the order of StepSaved: u_mean~ (L,F), u_cov~ (L,F,F), C~ (L,Pn,F), dgain (L,F),
+// C_u (L,Pn,F), z_mean (L,E), Z (L,E,E), C_d (L,E,D), Cxz (L,D,E), the controller's input
+// mean (L,Pn) and cov (L,Pn,Pn), Sp (L,Dp,Dp), Cx (L,D,Dp) (the last four alias mean and cov
+// where the features are the state), 11 controller and 11 model tensors of se_moments_forward,
+// the model's mean_f}.
 std::vector<at::Tensor> pilco_step_forward(
     const at::Tensor& mean, const at::Tensor& cov, const at::Tensor& cX, const at::Tensor& cil,
     const at::Tensor& clsf, const at::Tensor& cbeta, const at::Tensor& amp, int64_t squash,
     const at::Tensor& gX, const at::Tensor& gil, const at::Tensor& glsf, const at::Tensor& gbeta,
-    const at::Tensor& inv_k, bool need_grad, bool need_ctrl_grad, bool need_model_grad) {
+    const at::Tensor& inv_k, const StepFeatures& feat, bool need_grad, bool need_ctrl_grad,
+    bool need_model_grad) {
   TORCH_CHECK(squash >= kSquashNone && squash <= kSquashSat, "squash: 0, 1 or 2");
-  const int64_t L = mean.size(0), D = mean.size(1), F = cil.size(1), E = D + F;
-  TORCH_CHECK(gX.size(2) == E && gil.size(1) == D, "model: inputs [x, u], outputs x");
+  const int64_t L = mean.size(0), D = mean.size(1), F = cil.size(1), Dp = feat.Dp;
+  const int64_t Pn = static_cast<int64_t>(feat.pol.size()), Mn = static_cast<int64_t>(feat.mod.size());
+  const int64_t E = Mn + F;
+  TORCH_CHECK(feat.D == D, "features: state dim");
+  TORCH_CHECK(cX.size(2) == Pn && cil.size(2) == Pn, "controller: inputs phi[pol]");
+  TORCH_CHECK(gX.size(2) == E && gil.size(1) == D, "model: inputs [phi[mod], u], outputs x");
   TORCH_CHECK(squash == kSquashNone || (amp.numel() == F && amp.is_contiguous()),
               "amplitude must be (F,)");
   const auto opts = mean.options();
-  auto ctrl = se_moments_forward(mean, cov, cX, cil, clsf, cbeta, at::Tensor(), need_grad,
+  at::Tensor phi_mean = mean, phi_cov = cov, cx = cov;
+  if (!feat.no_angles) {
+    phi_mean = at::empty({L, Dp}, opts);
+    phi_cov = at::empty({L, Dp, Dp}, opts);
+    cx = at::empty({L, D, Dp}, opts);
+    AT_DISPATCH_FLOATING_TYPES(mean.scalar_type(), "pilco_step_forward_trig", [&] {
+      for (int64_t l = 0; l < L; ++l)
+        trig_forward<scalar_t>(mean.data_ptr<scalar_t>() + l * D,
+                               cov.data_ptr<scalar_t>() + l * D * D, D, feat.angles,
+                               phi_mean.data_ptr<scalar_t>() + l * Dp,
+                               phi_cov.data_ptr<scalar_t>() + l * Dp * Dp,
+                               cx.data_ptr<scalar_t>() + l * D * Dp);
+    });
+  }
+  at::Tensor pol_mean = phi_mean, pol_cov = phi_cov;
+  if (!feat.pol_all) {
+    pol_mean = at::empty({L, Pn}, opts);
+    pol_cov = at::empty({L, Pn, Pn}, opts);
+    AT_DISPATCH_FLOATING_TYPES(mean.scalar_type(), "pilco_step_forward_pol", [&] {
+      gather_marginal<scalar_t>(phi_mean, phi_cov, feat.pol, pol_mean, pol_cov);
+    });
+  }
+  auto ctrl = se_moments_forward(pol_mean, pol_cov, cX, cil, clsf, cbeta, at::Tensor(), need_grad,
                                  need_grad && need_ctrl_grad);
   at::Tensor u_mean = at::empty({L, F}, opts), u_cov = at::empty({L, F, F}, opts);
-  at::Tensor dgain = at::empty({L, F}, opts), C_u = at::empty({L, D, F}, opts);
+  at::Tensor dgain = at::empty({L, F}, opts), C_u = at::empty({L, Pn, F}, opts);
   at::Tensor z_mean = at::empty({L, E}, opts), Z = at::empty({L, E, E}, opts);
+  at::Tensor cxz = at::empty({L, D, E}, opts);
   AT_DISPATCH_FLOATING_TYPES(mean.scalar_type(), "pilco_step_forward_a", [&] {
     using st = scalar_t;
-    const st* pm = mean.data_ptr<st>();
-    const st* pS = cov.data_ptr<st>();
     const st* pmt = ctrl[0].data_ptr<st>();
     const st* pct = ctrl[1].data_ptr<st>();
     const st* pCt = ctrl[2].data_ptr<st>();
     const st* pa = squash == kSquashNone ? nullptr : amp.data_ptr<st>();
+    const auto& pol = feat.pol;
+    const auto& mod = feat.mod;
     for (int64_t l = 0; l < L; ++l) {
       st* um = u_mean.data_ptr<st>() + l * F;
       st* uc = u_cov.data_ptr<st>() + l * F * F;
       st* dg = dgain.data_ptr<st>() + l * F;
       squash_forward<st>(static_cast<int>(squash), pa, pmt + l * F, pct + l * F * F, F, um, uc,
                          dg);
-      st* Cu = C_u.data_ptr<st>() + l * D * F;
-      for (int64_t d = 0; d < D; ++d)
-        for (int64_t f = 0; f < F; ++f) Cu[d * F + f] = pCt[(l * D + d) * F + f] * dg[f];
+      st* Cu = C_u.data_ptr<st>() + l * Pn * F;
+      for (int64_t p = 0; p < Pn; ++p)
+        for (int64_t f = 0; f < F; ++f) Cu[p * F + f] = pCt[(l * Pn + p) * F + f] * dg[f];
+      const st* mp = phi_mean.data_ptr<st>() + l * Dp;
+      const st* Sp = phi_cov.data_ptr<st>() + l * Dp * Dp;
+      const st* Cx = cx.data_ptr<st>() + l * D * Dp;
       st* zm = z_mean.data_ptr<st>() + l * E;
       st* z = Z.data_ptr<st>() + l * E * E;
-      const st* S = pS + l * D * D;
-      for (int64_t d = 0; d < D; ++d) zm[d] = pm[l * D + d];
-      for (int64_t f = 0; f < F; ++f) zm[D + f] = um[f];
-      for (int64_t d = 0; d < D; ++d) {
-        for (int64_t e = 0; e < D; ++e) z[d * E + e] = S[d * D + e];
-        for (int64_t f = 0; f < F; ++f) {
+      st* cz = cxz.data_ptr<st>() + l * D * E;
+      for (int64_t i = 0; i < Mn; ++i) zm[i] = mp[mod[i]];
+      for (int64_t f = 0; f < F; ++f) zm[Mn + f] = um[f];
+      for (int64_t i = 0; i < Mn; ++i) {
+        for (int64_t j = 0; j < Mn; ++j) z[i * E + j] = Sp[mod[i] * Dp + mod[j]];
+        for (int64_t f = 0; f < F; ++f) {  // Cov[phi_mod, u] = Sp[mod, pol] C_u
           st sum = 0;
-          for (int64_t e = 0; e < D; ++e) sum += S[d * D + e] * Cu[e * F + f];
-          z[d * E + D + f] = sum;
-          z[(D + f) * E + d] = sum;
+          for (int64_t p = 0; p < Pn; ++p) sum += Sp[mod[i] * Dp + pol[p]] * Cu[p * F + f];
+          z[i * E + Mn + f] = sum;
+          z[(Mn + f) * E + i] = sum;
         }
       }
       for (int64_t f = 0; f < F; ++f)
-        for (int64_t g = 0; g < F; ++g) z[(D + f) * E + D + g] = uc[f * F + g];
+        for (int64_t g = 0; g < F; ++g) z[(Mn + f) * E + Mn + g] = uc[f * F + g];
+      for (int64_t r = 0; r < D; ++r) {  // Cov[x, z] = [Cx[:, mod], Cx[:, pol] C_u]
+        for (int64_t i = 0; i < Mn; ++i) cz[r * E + i] = Cx[r * Dp + mod[i]];
+        for (int64_t f = 0; f < F; ++f) {
+          st sum = 0;
+          for (int64_t p = 0; p < Pn; ++p) sum += Cx[r * Dp + pol[p]] * Cu[p * F + f];
+          cz[r * E + Mn + f] = sum;
+        }
+      }
     }
   });
   auto model = se_moments_forward(z_mean, Z, gX, gil, glsf, gbeta, inv_k, need_grad,
@@ -927,14 +1123,14 @@ std::vector<at::Tensor> pilco_step_forward(
       const st* md = model[0].data_ptr<st>() + l * D;
       const st* Sd = model[1].data_ptr<st>() + l * D * D;
       const st* Cd = model[2].data_ptr<st>() + l * E * D;
-      const st* z = Z.data_ptr<st>() + l * E * E;
+      const st* cz = cxz.data_ptr<st>() + l * D * E;
       st* mn = m_next.data_ptr<st>() + l * D;
       st* Sn = S_next.data_ptr<st>() + l * D * D;
       for (int64_t d = 0; d < D; ++d) mn[d] = m[d] + md[d];
       for (int64_t d = 0; d < D; ++d)
         for (int64_t c = 0; c < D; ++c) {
           st sum = 0;
-          for (int64_t e = 0; e < E; ++e) sum += z[d * E + e] * Cd[e * D + c];
+          for (int64_t e = 0; e < E; ++e) sum += cz[d * E + e] * Cd[e * D + c];
           cxd[d * D + c] = sum;
         }
       for (int64_t d = 0; d < D; ++d)
@@ -947,7 +1143,8 @@ std::vector<at::Tensor> pilco_step_forward(
   });
   std::vector<at::Tensor> out{m_next, S_next, bad};
   if (!need_grad) return out;
-  for (const at::Tensor& t : {ctrl[0], ctrl[1], ctrl[2], dgain, C_u, z_mean, Z, model[2]})
+  for (const at::Tensor& t : {ctrl[0], ctrl[1], ctrl[2], dgain, C_u, z_mean, Z, model[2], cxz,
+                              pol_mean, pol_cov, phi_cov, cx})
     out.push_back(t);
   for (size_t i = 3; i < ctrl.size(); ++i) out.push_back(ctrl[i]);
   for (size_t i = 3; i < model.size(); ++i) out.push_back(model[i]);
@@ -962,103 +1159,117 @@ std::vector<at::Tensor> pilco_step_backward(
     const at::Tensor& mean, const at::Tensor& cov, const at::Tensor& cX, const at::Tensor& cil,
     const at::Tensor& clsf, const at::Tensor& cbeta, const at::Tensor& amp, int64_t squash,
     const at::Tensor& gX, const at::Tensor& gil, const at::Tensor& glsf, const at::Tensor& gbeta,
-    bool latent, const std::vector<at::Tensor>& saved, const at::Tensor& g_mn_in,
-    const at::Tensor& g_Sn_in, bool need_ctrl_grad, bool need_model_grad) {
-  const int64_t L = mean.size(0), D = mean.size(1), F = cil.size(1), E = D + F;
-  TORCH_CHECK(saved.size() == 8 + 11 + 11 + 1, "pilco_step_backward: saved tensors");
-  const at::Tensor &u_mean_t = saved[0], &u_cov_t = saved[1], &C_t = saved[2], &dgain = saved[3];
-  const at::Tensor &C_u = saved[4], &z_mean = saved[5], &Z = saved[6], &C_d = saved[7];
-  auto cs = [&](int i) -> const at::Tensor& { return saved[8 + i]; };
-  auto ms = [&](int i) -> const at::Tensor& { return saved[19 + i]; };
-  const at::Tensor& model_mean = saved[30];
+    const StepFeatures& feat, bool latent, const std::vector<at::Tensor>& saved,
+    const at::Tensor& g_mn_in, const at::Tensor& g_Sn_in, bool need_ctrl_grad,
+    bool need_model_grad) {
+  const int64_t L = mean.size(0), D = mean.size(1), F = cil.size(1), Dp = feat.Dp;
+  const int64_t Pn = static_cast<int64_t>(feat.pol.size()), Mn = static_cast<int64_t>(feat.mod.size());
+  const int64_t E = Mn + F;
+  TORCH_CHECK(saved.size() == kNumSaved, "pilco_step_backward: saved tensors");
+  const at::Tensor &u_mean_t = saved[kUMeanT], &u_cov_t = saved[kUCovT], &C_t = saved[kCT];
+  const at::Tensor &dgain = saved[kDGain], &C_u = saved[kCU], &z_mean = saved[kZMean];
+  const at::Tensor &Z = saved[kZ], &C_d = saved[kCD], &cxz = saved[kCxz];
+  const at::Tensor &pol_mean = saved[kPolMean], &pol_cov = saved[kPolCov];
+  const at::Tensor &phi_cov = saved[kPhiCov], &cx = saved[kCx];
+  auto cs = [&](int i) -> const at::Tensor& { return saved[kCtrlSaved + i]; };
+  auto ms = [&](int i) -> const at::Tensor& { return saved[kModelSaved + i]; };
+  const at::Tensor& model_mean = saved[kModelMean];
   const at::Tensor g_mn = g_mn_in.contiguous(), g_Sn = g_Sn_in.contiguous();
   const auto opts = mean.options();
-  // Steps 5 and 4's output side: gradients of mu_d, S_d, C_d.
+  // Step 5 and the output side of 4: gradients of mu_d, S_d, C_d and of Cov[x, z].
   at::Tensor g_md = g_mn, g_Sd = at::empty({L, D, D}, opts), g_Cd = at::empty({L, E, D}, opts);
   at::Tensor g_mean = g_mn.clone(), g_cov = at::empty({L, D, D}, opts);
-  at::Tensor g_Z_direct = at::empty({L, E, E}, opts);
+  at::Tensor g_cxz = at::empty({L, D, E}, opts);
   AT_DISPATCH_FLOATING_TYPES(mean.scalar_type(), "pilco_step_backward_a", [&] {
     using st = scalar_t;
+    std::vector<st> sym(D * D);
     for (int64_t l = 0; l < L; ++l) {
       const st* gS = g_Sn.data_ptr<st>() + l * D * D;
-      const st* z = Z.data_ptr<st>() + l * E * E;
+      const st* cz = cxz.data_ptr<st>() + l * D * E;
       const st* Cd = C_d.data_ptr<st>() + l * E * D;
       st* gsd = g_Sd.data_ptr<st>() + l * D * D;
       st* gcd = g_Cd.data_ptr<st>() + l * E * D;
       st* gc = g_cov.data_ptr<st>() + l * D * D;
-      st* gz = g_Z_direct.data_ptr<st>() + l * E * E;
-      std::vector<st> sym(D * D);
+      st* gcz = g_cxz.data_ptr<st>() + l * D * E;
       for (int64_t d = 0; d < D; ++d)
         for (int64_t c = 0; c < D; ++c) sym[d * D + c] = st(0.5) * (gS[d * D + c] + gS[c * D + d]);
       for (int64_t i = 0; i < D * D; ++i) {
         gsd[i] = sym[i];
         gc[i] = sym[i];
       }
-      // Cov[x, Delta] = Z[:D, :] C_d enters as cxd + cxd^T: its gradient is 2 sym.
+      // Cov[x, Delta] = Cxz C_d enters as cxd + cxd^T: its gradient is 2 sym.
       for (int64_t e = 0; e < E; ++e)
         for (int64_t c = 0; c < D; ++c) {
           st sum = 0;
-          for (int64_t d = 0; d < D; ++d) sum += z[d * E + e] * 2 * sym[d * D + c];
+          for (int64_t d = 0; d < D; ++d) sum += cz[d * E + e] * 2 * sym[d * D + c];
           gcd[e * D + c] = sum;
         }
-      for (int64_t i = 0; i < E * E; ++i) gz[i] = 0;
       for (int64_t d = 0; d < D; ++d)
         for (int64_t e = 0; e < E; ++e) {
           st sum = 0;
           for (int64_t c = 0; c < D; ++c) sum += 2 * sym[d * D + c] * Cd[e * D + c];
-          gz[d * E + e] = sum;
+          gcz[d * E + e] = sum;
         }
     }
   });
   auto gm = se_moments_backward(z_mean, Z, gX, gil, glsf, gbeta, latent, model_mean, ms(0), ms(1),
                                 ms(2), ms(3), ms(4), ms(5), ms(6), ms(7), ms(8), ms(9), ms(10),
                                 g_md, g_Sd, g_Cd, need_model_grad);
-  // Steps 3 and 2 backward: to the controller's outputs (mu~, S~, C~).
+  // Steps 3 and 2 backward: to the features' moments and the controller's outputs (mu~, S~, C~).
+  at::Tensor g_pm = at::zeros({L, Dp}, opts), g_pS = at::zeros({L, Dp, Dp}, opts);
+  at::Tensor g_pcx = at::zeros({L, D, Dp}, opts);
   at::Tensor g_ut = at::zeros({L, F}, opts), g_Ut = at::zeros({L, F, F}, opts);
-  at::Tensor g_Ct = at::empty({L, D, F}, opts);
+  at::Tensor g_Ct = at::empty({L, Pn, F}, opts);
   AT_DISPATCH_FLOATING_TYPES(mean.scalar_type(), "pilco_step_backward_b", [&] {
     using st = scalar_t;
     const st* pa = squash == kSquashNone ? nullptr : amp.data_ptr<st>();
-    std::vector<st> g_um(F), g_uc(F * F), g_dg(F), g_cxu(D * F), g_Cu(D * F);
+    const auto& pol = feat.pol;
+    const auto& mod = feat.mod;
+    std::vector<st> g_um(F), g_uc(F * F), g_dg(F), g_Cu(Pn * F);
     for (int64_t l = 0; l < L; ++l) {
-      const st* S = cov.data_ptr<st>() + l * D * D;
       const st* gzm = gm[0].data_ptr<st>() + l * E;
-      const st* gz_se = gm[1].data_ptr<st>() + l * E * E;
-      const st* gz_d = g_Z_direct.data_ptr<st>() + l * E * E;
-      const st* Cu = C_u.data_ptr<st>() + l * D * F;
-      const st* Ct = C_t.data_ptr<st>() + l * D * F;
+      const st* gz = gm[1].data_ptr<st>() + l * E * E;
+      const st* gcz = g_cxz.data_ptr<st>() + l * D * E;
+      const st* Cu = C_u.data_ptr<st>() + l * Pn * F;
+      const st* Ct = C_t.data_ptr<st>() + l * Pn * F;
       const st* dg = dgain.data_ptr<st>() + l * F;
-      st* gmean = g_mean.data_ptr<st>() + l * D;
-      st* gc = g_cov.data_ptr<st>() + l * D * D;
-      auto gz = [&](int64_t i, int64_t j) { return gz_se[i * E + j] + gz_d[i * E + j]; };
-      for (int64_t d = 0; d < D; ++d) gmean[d] += gzm[d];
-      for (int64_t f = 0; f < F; ++f) g_um[f] = gzm[D + f];
-      for (int64_t d = 0; d < D; ++d)
-        for (int64_t e = 0; e < D; ++e) gc[d * D + e] += gz(d, e);
-      for (int64_t d = 0; d < D; ++d)
-        for (int64_t f = 0; f < F; ++f) g_cxu[d * F + f] = gz(d, D + f) + gz(D + f, d);
+      const st* Sp = phi_cov.data_ptr<st>() + l * Dp * Dp;
+      const st* Cx = cx.data_ptr<st>() + l * D * Dp;
+      st* gmp = g_pm.data_ptr<st>() + l * Dp;
+      st* gSp = g_pS.data_ptr<st>() + l * Dp * Dp;
+      st* gCx = g_pcx.data_ptr<st>() + l * D * Dp;
+      std::fill(g_Cu.begin(), g_Cu.end(), st(0));
+      for (int64_t i = 0; i < Mn; ++i) gmp[mod[i]] += gzm[i];
+      for (int64_t f = 0; f < F; ++f) g_um[f] = gzm[Mn + f];
+      for (int64_t i = 0; i < Mn; ++i) {
+        for (int64_t j = 0; j < Mn; ++j) gSp[mod[i] * Dp + mod[j]] += gz[i * E + j];
+        for (int64_t f = 0; f < F; ++f) {  // Z's block Sp[mod, pol] C_u, in two places
+          const st g = gz[i * E + Mn + f] + gz[(Mn + f) * E + i];
+          for (int64_t p = 0; p < Pn; ++p) {
+            gSp[mod[i] * Dp + pol[p]] += g * Cu[p * F + f];
+            g_Cu[p * F + f] += Sp[mod[i] * Dp + pol[p]] * g;
+          }
+        }
+      }
       for (int64_t f = 0; f < F; ++f)
-        for (int64_t g = 0; g < F; ++g) g_uc[f * F + g] = gz(D + f, D + g);
-      // cxu = S C_u.
-      for (int64_t d = 0; d < D; ++d)
-        for (int64_t e = 0; e < D; ++e) {
-          st sum = 0;
-          for (int64_t f = 0; f < F; ++f) sum += g_cxu[d * F + f] * Cu[e * F + f];
-          gc[d * D + e] += sum;
-        }
-      for (int64_t e = 0; e < D; ++e)
+        for (int64_t g = 0; g < F; ++g) g_uc[f * F + g] = gz[(Mn + f) * E + Mn + g];
+      for (int64_t r = 0; r < D; ++r) {  // Cxz = [Cx[:, mod], Cx[:, pol] C_u]
+        for (int64_t i = 0; i < Mn; ++i) gCx[r * Dp + mod[i]] += gcz[r * E + i];
         for (int64_t f = 0; f < F; ++f) {
-          st sum = 0;
-          for (int64_t d = 0; d < D; ++d) sum += S[d * D + e] * g_cxu[d * F + f];
-          g_Cu[e * F + f] = sum;
+          const st g = gcz[r * E + Mn + f];
+          for (int64_t p = 0; p < Pn; ++p) {
+            gCx[r * Dp + pol[p]] += g * Cu[p * F + f];
+            g_Cu[p * F + f] += Cx[r * Dp + pol[p]] * g;
+          }
         }
+      }
       // C_u = C~ diag(dgain).
-      st* gct = g_Ct.data_ptr<st>() + l * D * F;
+      st* gct = g_Ct.data_ptr<st>() + l * Pn * F;
       for (int64_t f = 0; f < F; ++f) g_dg[f] = 0;
-      for (int64_t d = 0; d < D; ++d)
+      for (int64_t p = 0; p < Pn; ++p)
         for (int64_t f = 0; f < F; ++f) {
-          gct[d * F + f] = g_Cu[d * F + f] * dg[f];
-          g_dg[f] += g_Cu[d * F + f] * Ct[d * F + f];
+          gct[p * F + f] = g_Cu[p * F + f] * dg[f];
+          g_dg[f] += g_Cu[p * F + f] * Ct[p * F + f];
         }
       squash_backward<st>(static_cast<int>(squash), pa, u_mean_t.data_ptr<st>() + l * F,
                           u_cov_t.data_ptr<st>() + l * F * F, F, g_um.data(), g_uc.data(),
@@ -1066,11 +1277,27 @@ std::vector<at::Tensor> pilco_step_backward(
                           g_Ut.data_ptr<st>() + l * F * F);
     }
   });
-  auto gc = se_moments_backward(mean, cov, cX, cil, clsf, cbeta, false, u_mean_t, cs(0), cs(1),
-                                cs(2), cs(3), cs(4), cs(5), cs(6), cs(7), cs(8), cs(9), cs(10),
-                                g_ut, g_Ut, g_Ct, need_ctrl_grad);
-  g_mean.add_(gc[0]);
-  g_cov.add_(gc[1]);
+  auto gc = se_moments_backward(pol_mean, pol_cov, cX, cil, clsf, cbeta, false, u_mean_t, cs(0),
+                                cs(1), cs(2), cs(3), cs(4), cs(5), cs(6), cs(7), cs(8), cs(9),
+                                cs(10), g_ut, g_Ut, g_Ct, need_ctrl_grad);
+  // Step 1's input phi[pol], then step 0: the features' moments back to m and S.
+  AT_DISPATCH_FLOATING_TYPES(mean.scalar_type(), "pilco_step_backward_c", [&] {
+    using st = scalar_t;
+    const auto& pol = feat.pol;
+    for (int64_t l = 0; l < L; ++l) {
+      const st* gpm = gc[0].data_ptr<st>() + l * Pn;
+      const st* gpS = gc[1].data_ptr<st>() + l * Pn * Pn;
+      st* gmp = g_pm.data_ptr<st>() + l * Dp;
+      st* gSp = g_pS.data_ptr<st>() + l * Dp * Dp;
+      for (int64_t p = 0; p < Pn; ++p) {
+        gmp[pol[p]] += gpm[p];
+        for (int64_t q = 0; q < Pn; ++q) gSp[pol[p] * Dp + pol[q]] += gpS[p * Pn + q];
+      }
+      trig_backward<st>(mean.data_ptr<st>() + l * D, cov.data_ptr<st>() + l * D * D, D,
+                        feat.angles, gmp, gSp, g_pcx.data_ptr<st>() + l * D * Dp,
+                        g_mean.data_ptr<st>() + l * D, g_cov.data_ptr<st>() + l * D * D);
+    }
+  });
   return {g_mean, g_cov, gc[2], gc[3], gc[4], gc[5], gm[2], gm[3], gm[4], gm[5]};
 }
 
@@ -1082,25 +1309,36 @@ std::vector<at::Tensor> pilco_step_backward(
 struct RolloutState {
   std::vector<std::vector<at::Tensor>> steps;  // per step: saved tensors of pilco_step_forward
   std::vector<at::Tensor> means, covs;         // step inputs (L, D), (L, D, D)
+  std::vector<int64_t> angles, pol, mod;       // the state features
   bool latent = false;
 };
 
+// angles, pol, mod: the state features (StepFeatures); an empty pol or mod stands for all of phi.
 std::tuple<at::Tensor, at::Tensor, at::Tensor, std::shared_ptr<RolloutState>> pilco_rollout_forward(
     const at::Tensor& mean, const at::Tensor& cov, const at::Tensor& cX, const at::Tensor& cil,
     const at::Tensor& clsf, const at::Tensor& cbeta, const at::Tensor& amp, int64_t squash,
     const at::Tensor& gX, const at::Tensor& gil, const at::Tensor& glsf, const at::Tensor& gbeta,
-    const at::Tensor& inv_k, int64_t horizon, bool need_grad, bool need_ctrl_grad,
-    bool need_model_grad) {
+    const at::Tensor& inv_k, int64_t horizon, const std::vector<int64_t>& angles,
+    const std::vector<int64_t>& pol, const std::vector<int64_t>& mod, bool need_grad,
+    bool need_ctrl_grad, bool need_model_grad) {
   TORCH_CHECK(horizon >= 1, "horizon must be >= 1");
+  TORCH_CHECK(mean.dim() == 2 && cov.dim() == 3, "mean (L, D), cov (L, D, D)");
+  const int64_t D = mean.size(1);
   auto state = std::make_shared<RolloutState>();
   state->latent = inv_k.defined() && inv_k.numel() > 0;
+  state->angles = angles;
+  std::vector<int64_t> all(D + 2 * static_cast<int64_t>(angles.size()));
+  for (size_t d = 0; d < all.size(); ++d) all[d] = static_cast<int64_t>(d);
+  state->pol = pol.empty() ? all : pol;
+  state->mod = mod.empty() ? all : mod;
+  const StepFeatures feat(D, state->angles, state->pol, state->mod);
   std::vector<at::Tensor> means{mean}, covs{cov}, bads;
   at::Tensor m = mean, S = cov;
   for (int64_t t = 0; t < horizon; ++t) {
     std::vector<at::Tensor> out;
     try {
       out = pilco_step_forward(m, S, cX, cil, clsf, cbeta, amp, squash, gX, gil, glsf, gbeta,
-                               inv_k, need_grad, need_ctrl_grad, need_model_grad);
+                               inv_k, feat, need_grad, need_ctrl_grad, need_model_grad);
     } catch (const c10::Error& exc) {
       TORCH_CHECK(false, "step ", t + 1, " failed: ", exc.what_without_backtrace());
     }
@@ -1128,12 +1366,13 @@ std::vector<at::Tensor> pilco_rollout_backward(
     bool need_model_grad) {
   const int64_t T = static_cast<int64_t>(state->steps.size());
   TORCH_CHECK(T > 0, "pilco_rollout_backward: nothing saved (forward without gradients)");
+  const StepFeatures feat(state->means[0].size(1), state->angles, state->pol, state->mod);
   at::Tensor g_m = g_means.select(1, T).contiguous(), g_S = g_covs.select(1, T).contiguous();
   std::vector<at::Tensor> total(8);
   for (int64_t t = T - 1; t >= 0; --t) {
     auto g = pilco_step_backward(state->means[t], state->covs[t], cX, cil, clsf, cbeta, amp,
-                                 squash, gX, gil, glsf, gbeta, state->latent, state->steps[t],
-                                 g_m, g_S, need_ctrl_grad, need_model_grad);
+                                 squash, gX, gil, glsf, gbeta, feat, state->latent,
+                                 state->steps[t], g_m, g_S, need_ctrl_grad, need_model_grad);
     for (int i = 0; i < 8; ++i) {
       if (g[2 + i].numel() == 0) continue;
       if (total[i].defined()) total[i].add_(g[2 + i]);

@@ -1,10 +1,11 @@
 """PILCO's propagation as a single fused CPU operation (optional fast path).
 
 :func:`fused_rollout` computes what ``T`` calls of :func:`safe_pilco.pilco.propagate_step`
-compute for a state without features, an RBF-network (SE-ARD) controller with ``sin``/``sat``
-saturation or none, and an SE-ARD GP dynamics model — per step controller moment matching,
-squashing, the joint state-action Gaussian, the GP moment matching and the state update — in one
-C++ forward pass (``_se_moments.cpp``: ``pilco_rollout_forward``) with a hand-derived backward
+compute for an RBF-network (SE-ARD) controller with ``sin``/``sat`` saturation or none and an
+SE-ARD GP dynamics model, reading the state itself or its features ``φ = [x, sin θ, cos θ]``
+(:class:`~safe_pilco.features.StateFeatures`) — per step the features' moments, controller moment
+matching, squashing, the joint feature-action Gaussian, the GP moment matching and the state
+update — in one C++ forward pass (``_se_moments.cpp``: ``pilco_rollout_forward``) with a hand-derived backward
 pass through time (``pilco_rollout_backward``); :func:`fused_propagate_step` is its one-step case.
 At ``n <= 300`` training points a composed torch step is mostly per-operation overhead (~500
 operations forward and as many backward); this is one autograd node for the whole horizon.
@@ -13,10 +14,12 @@ The composed path stays the reference (tests compare values and gradients) and t
 :func:`fused_propagate_step` returns ``None`` wherever the fused operation does not apply (not
 CPU float32/float64, the kernel cannot be built, :data:`USE_FUSED_STEP` or
 :data:`safe_pilco.moments.se.USE_FUSED` is ``False``, a differentiable or batched ``inv_k``, a
-batched GP).
+batched GP, inputs that do not match the features).
 """
 
 from __future__ import annotations
+
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
@@ -24,6 +27,9 @@ from torch import Tensor
 from . import fused as _fused
 from . import se as _se
 from .se import SETerms
+
+if TYPE_CHECKING:
+    from ..features import StateFeatures
 
 #: Use the fused step and rollout where they apply (and :data:`safe_pilco.moments.se.USE_FUSED` is
 #: set); ``False`` forces the composed path.
@@ -39,8 +45,11 @@ def _flatten(
     amplitude: Tensor | None,
     squash: str | None,
     model_terms: SETerms,
-) -> tuple[tuple[int, ...], list[Tensor | None]] | None:
-    """The operation's arguments (batch flattened to ``L``) and the batch shape, or ``None``."""
+    features: StateFeatures | None,
+) -> tuple[tuple[int, ...], list[Tensor | None], tuple[list[int], list[int], list[int]]] | None:
+    """The operation's tensor arguments (batch flattened to ``L``), the batch shape and the
+    features ``(angle_dims, policy_dims, model_dims)`` (empty lists: the state itself), or
+    ``None``."""
     if not (USE_FUSED_STEP and _se.USE_FUSED) or squash not in _SQUASH_CODES:
         return None
     c, g = controller_terms, model_terms
@@ -55,7 +64,23 @@ def _flatten(
     if not _fused.supports(mean, cov, *ctrl_tensors, *model_tensors, g.inv_k, amplitude):
         return None
     D, F = mean.shape[-1], c.inv_lengthscales.shape[-2]
-    if g.inputs.shape[-1] != D + F or c.inputs.shape[-1] != D or not _fused.fused_available():
+    if features is None or features.is_identity:
+        dims: tuple[list[int], list[int], list[int]] = ([], [], [])
+        n_pol, n_mod = D, D
+    else:
+        if features.state_dim != D:
+            return None
+        dims = (
+            list(features.angle_dims),
+            list(features.policy_dims or ()),
+            list(features.model_dims or ()),
+        )
+        n_pol, n_mod = len(dims[1]), len(dims[2])
+    if (
+        g.inputs.shape[-1] != n_mod + F
+        or c.inputs.shape[-1] != n_pol
+        or not _fused.fused_available()
+    ):
         return None
     lead, flat = _se.flatten_batch(mean, cov, c)
     model = (g.inputs[None], g.inv_lengthscales[None], g.log_signal_variance[None], g.beta[None])
@@ -63,7 +88,7 @@ def _flatten(
     args.append(mean.new_empty(0) if amplitude is None else amplitude.contiguous())
     args += [t if t.is_contiguous() else t.contiguous() for t in model]
     args.append(None if g.inv_k is None else g.inv_k.detach())
-    return lead, args
+    return lead, args, dims
 
 
 def fused_propagate_step(
@@ -73,6 +98,7 @@ def fused_propagate_step(
     amplitude: Tensor | None,
     squash: str | None,
     model_terms: SETerms,
+    features: StateFeatures | None = None,
 ) -> tuple[Tensor, Tensor, Tensor] | None:
     """One step ``N(m, S) -> N(m', S')`` by the fused operation, or ``None`` where it does not
     apply.
@@ -80,19 +106,20 @@ def fused_propagate_step(
     Args:
         mean: ``(..., D)``, cov: ``(..., D, D)`` state distribution at ``t - 1``.
         controller_terms: the RBF network as a GP mean (:class:`SETerms` with ``F`` outputs and
-            ``D`` inputs, ``inv_k=None``); tensors may carry leading batch dims that broadcast
-            with ``mean`` (a batch of controllers).
+            ``D`` inputs, or ``len(policy_dims)`` with features; ``inv_k=None``); tensors may
+            carry leading batch dims that broadcast with ``mean`` (a batch of controllers).
         amplitude: ``(F,)`` maximal action of the saturation, or ``None`` without one.
         squash: ``"sin"``, ``"sat"`` or ``None`` (no saturation).
-        model_terms: the dynamics GP's :class:`SETerms` (inputs ``[x, u]``, ``D`` outputs), no
-            batch dims.
+        model_terms: the dynamics GP's :class:`SETerms` (inputs ``[x, u]``, or
+            ``[φ[model_dims], u]`` with features; ``D`` outputs), no batch dims.
+        features: the state features the controller and the GP read (default: the state).
 
     Returns:
         ``(m', S', bad)``: ``(..., D)``, ``(..., D, D)`` (symmetrised) and ``bad: (...)`` bool,
         true where ``S'`` has no Cholesky factor (the caller applies
         :func:`~safe_pilco.pilco.psd_guard`).
     """
-    out = fused_rollout(mean, cov, controller_terms, amplitude, squash, model_terms, 1)
+    out = fused_rollout(mean, cov, controller_terms, amplitude, squash, model_terms, 1, features)
     if out is None:
         return None
     means, covs, bad = out
@@ -103,16 +130,21 @@ class _PilcoRollout(torch.autograd.Function):
     """``(m_0, S_0) -> (m_t, S_t)_{t=0..T}`` in one C++ call, with the backward pass through time
     in one call (the per-step saved tensors stay in C++, held by this node until the graph is
     freed). Inputs flattened (see :func:`_flatten`): ``mean, cov``, 4 controller terms, the
-    amplitude, 4 model terms, ``inv_k``, the squashing code and the horizon.
+    amplitude, 4 model terms, ``inv_k``, the squashing code, the horizon and the features
+    (``angle_dims, policy_dims, model_dims`` as lists; empty: the state itself).
 
-    Backward of a step (``_se_moments.cpp``'s steps in reverse): ``S' = sym(S + S_Δ + C + Cᵀ)``
-    with ``C = Z[:D, :] C_Δ`` gives ``S̄_Δ = sym(S̄')``, ``C̄_Δ = Z[:D, :]ᵀ 2 sym(S̄')`` and
-    ``Z̄[:D, :] += 2 sym(S̄') C_Δᵀ``; the model's moment-matching backward gives ``z̄, Z̄``;
-    ``Z = [[S, S C_u], [·, S_u]]`` splits into ``S̄``, ``(S C_u)‾`` and ``S̄_u``;
-    ``C_u = C̃ diag(g)`` with ``g = E[squash'(ũ)]``; the squashing backward gives ``ū, Ū`` of the
-    pre-squash action; the controller's moment-matching backward gives ``m̄, S̄`` and the
-    controller's parameter gradients. Through time, ``m̄_{t-1}, S̄_{t-1}`` are those plus the
-    gradients of ``m_{t-1}, S_{t-1}`` themselves.
+    Backward of a step (``_se_moments.cpp``'s steps in reverse), with ``φ`` the features
+    (``m_φ, S_φ``, ``C_x = Cov[x, φ]``), ``P``/``M`` the controller's/model's dims and
+    ``C_xz = Cov[x, z] = [C_x[:, M], C_x[:, P] C_u]`` (``= Z[:D, :]`` without features):
+    ``S' = sym(S + S_Δ + C + Cᵀ)`` with ``C = C_xz C_Δ`` gives ``S̄_Δ = sym(S̄')``,
+    ``C̄_Δ = C_xzᵀ 2 sym(S̄')`` and ``C̄_xz = 2 sym(S̄') C_Δᵀ``; the model's moment-matching
+    backward gives ``z̄, Z̄``; ``Z = [[S_φ[M, M], S_φ[M, P] C_u], [·, S_u]]`` and ``C_xz`` split
+    into ``S̄_φ``, ``C̄_x``, ``C̄_u`` and ``S̄_u``; ``C_u = C̃ diag(g)`` with
+    ``g = E[squash'(ũ)]``; the squashing backward gives ``ū, Ū`` of the pre-squash action; the
+    controller's moment-matching backward gives ``m̄_φ[P], S̄_φ[P, P]`` and the controller's
+    parameter gradients; the sine/cosine moments' backward (:mod:`~safe_pilco.moments.trig`'s
+    formulas differentiated) takes ``m̄_φ, S̄_φ, C̄_x`` to ``m̄, S̄``. Through time,
+    ``m̄_{t-1}, S̄_{t-1}`` are those plus the gradients of ``m_{t-1}, S_{t-1}`` themselves.
     """
 
     @staticmethod
@@ -132,6 +164,9 @@ class _PilcoRollout(torch.autograd.Function):
         inv_k,
         squash_code,
         horizon,
+        angle_dims,
+        policy_dims,
+        model_dims,
     ):
         need = ctx.needs_input_grad
         need_ctrl, need_model = any(need[2:6]), any(need[7:11])
@@ -152,6 +187,9 @@ class _PilcoRollout(torch.autograd.Function):
             gbeta,
             mean.new_empty(0) if inv_k is None else inv_k,
             horizon,
+            angle_dims,
+            policy_dims,
+            model_dims,
             need_grad,
             need_ctrl,
             need_model,
@@ -189,8 +227,8 @@ class _PilcoRollout(torch.autograd.Function):
         need = ctx.needs_input_grad
         g = [gr if need[i] else None for i, gr in enumerate(grads[:6])]
         g_model = [gr if need[7 + i] else None for i, gr in enumerate(grads[6:])]
-        # no gradient for the amplitude, inv_k, the squashing code and the horizon
-        return (*g, None, *g_model, None, None, None)
+        # no gradient for the amplitude, inv_k, the squashing code, the horizon and the features
+        return (*g, None, *g_model, None, None, None, None, None, None)
 
 
 def fused_rollout(
@@ -201,6 +239,7 @@ def fused_rollout(
     squash: str | None,
     model_terms: SETerms,
     horizon: int,
+    features: StateFeatures | None = None,
 ) -> tuple[Tensor, Tensor, Tensor] | None:
     """``horizon`` steps of :func:`fused_propagate_step` in one operation, or ``None`` where it
     does not apply (arguments as there).
@@ -212,12 +251,12 @@ def fused_rollout(
         :func:`~safe_pilco.pilco.psd_guard`). A failed Cholesky inside a step raises
         :class:`torch.linalg.LinAlgError` naming the step.
     """
-    flat = _flatten(mean, cov, controller_terms, amplitude, squash, model_terms)
+    flat = _flatten(mean, cov, controller_terms, amplitude, squash, model_terms, features)
     if flat is None:
         return None
-    lead, args = flat
+    lead, args, dims = flat
     D = mean.shape[-1]
-    means, covs, bad = _PilcoRollout.apply(*args, _SQUASH_CODES[squash], int(horizon))
+    means, covs, bad = _PilcoRollout.apply(*args, _SQUASH_CODES[squash], int(horizon), *dims)
     T1 = int(horizon) + 1
     return (
         means.reshape(*lead, T1, D),

@@ -511,16 +511,18 @@ def flatten_batch(
 ) -> tuple[tuple[int, ...], list[Tensor]]:
     """Inputs and GP terms with their batch dims broadcast and flattened to one, for the fused
     operations: the batch shape ``lead`` and, contiguous, ``mean: (L, E)``, ``cov: (L, E, E)``,
-    ``inputs: (Lt, n, E)``, ``inv_lengthscales: (Lt, D, E)``, ``log_signal_variance: (Lt, D)``,
+    ``inputs: (Lt, n, E')``, ``inv_lengthscales: (Lt, D, E')``, ``log_signal_variance: (Lt, D)``,
     ``beta: (Lt, D, n)`` with ``L = prod(lead)`` and ``Lt = 1`` (one GP shared by all inputs) or
-    ``L`` (one per input: a batch of controllers). ``terms.inv_k`` is not touched."""
+    ``L`` (one per input: a batch of controllers). The GP's input dim ``E'`` is ``E`` in moment
+    matching; the fused rollout passes the state with a controller that reads features of it.
+    ``terms.inv_k`` is not touched."""
     X, inv_ell, log_sf2, beta = (
         terms.inputs,
         terms.inv_lengthscales,
         terms.log_signal_variance,
         terms.beta,
     )
-    E, D, n = mean.shape[-1], inv_ell.shape[-2], X.shape[-2]
+    E, Et, D, n = mean.shape[-1], X.shape[-1], inv_ell.shape[-2], X.shape[-2]
     term_lead = torch.broadcast_shapes(
         X.shape[:-2], inv_ell.shape[:-2], log_sf2.shape[:-1], beta.shape[:-2]
     )
@@ -528,15 +530,15 @@ def flatten_batch(
     L = math.prod(lead)
     if math.prod(term_lead) == 1:
         gp = (
-            X.reshape(1, n, E),
-            inv_ell.reshape(1, D, E),
+            X.reshape(1, n, Et),
+            inv_ell.reshape(1, D, Et),
             log_sf2.reshape(1, D),
             beta.reshape(1, D, n),
         )
     else:
         gp = (
-            X.expand(*lead, n, E).reshape(L, n, E),
-            inv_ell.expand(*lead, D, E).reshape(L, D, E),
+            X.expand(*lead, n, Et).reshape(L, n, Et),
+            inv_ell.expand(*lead, D, Et).reshape(L, D, Et),
             log_sf2.expand(*lead, D).reshape(L, D),
             beta.expand(*lead, D, n).reshape(L, D, n),
         )

@@ -3,7 +3,8 @@
 * :class:`safe_pilco.moments.se._SEMoments` (the whole of ``se_moment_match_factor`` in C++, with a
   hand-derived backward);
 * :func:`safe_pilco.moments.fused_step.fused_propagate_step` and
-  :func:`~safe_pilco.moments.fused_step.fused_rollout` (a whole PILCO step / rollout).
+  :func:`~safe_pilco.moments.fused_step.fused_rollout` (a whole PILCO step / rollout, on the
+  state itself or through sine/cosine state features).
 
 The reference is the composed torch path with autograd (``se.USE_FUSED = False``); values and
 gradients must agree to rounding (float64) and ``gradcheck`` must pass on the fused operations
@@ -21,6 +22,7 @@ import torch
 import safe_pilco.moments.fused_step as fused_step
 import safe_pilco.moments.se as se
 from safe_pilco import MGPR, PILCO, NumericalError, RBFController, SaturatingCost, propagate_step
+from safe_pilco.features import StateFeatures
 from safe_pilco.moments.se import SETerms, se_moment_match_factor
 
 DT = torch.float64
@@ -366,8 +368,8 @@ def test_rollout_cholesky_failure_names_the_step():
         pilco.propagate()
 
 
-def test_features_and_linear_controllers_keep_the_composed_path():
-    """The fused rollout only takes the RBF network without state features."""
+def test_linear_controllers_keep_the_composed_path():
+    """The fused rollout only takes the RBF network."""
     from safe_pilco import LinearController
 
     pilco, _ = _problem()
@@ -375,3 +377,158 @@ def test_features_and_linear_controllers_keep_the_composed_path():
     with _counting_rollouts() as calls:
         pilco.expected_cost()
     assert calls["n"] == 0
+
+
+# ----------------------------------------------------------------- rollout through state features
+def _feature_problem(
+    angles=(3,),
+    policy_dims=None,
+    model_dims=None,
+    restarts=None,
+    init_lead=(),
+    squash="sat",
+    n=20,
+    horizon=5,
+    seed=0,
+):
+    """A 4-dim state whose controller and GP read ``φ = [x, sin θ, cos θ]`` (default dims: the
+    non-angles and the sines and cosines, as PILCO's cart-pole), with a correlated initial
+    covariance so that every cross term of the features' moments is non-zero."""
+    gen = torch.Generator().manual_seed(seed)
+    D, F = 4, 1
+    features = StateFeatures(D, angles, policy_dims, model_dims)
+    n_pol, n_mod = len(features.policy_dims), len(features.model_dims)
+    X = torch.randn(n, n_mod + F, generator=gen, dtype=DT)
+    Y = 0.2 * torch.sin(X[:, :1] + X[:, -1:] + torch.arange(D, dtype=DT)) + 0.01 * torch.randn(
+        n, D, generator=gen, dtype=DT
+    )
+    model = MGPR(
+        X,
+        Y,
+        lengthscales=torch.full((n_mod + F,), 1.2),
+        signal_variance=torch.full((D,), 0.05),
+        noise_variance=torch.full((D,), 1e-3),
+    )
+    ctrl = RBFController(n_pol, F, 10, max_action=1.5, squash=squash, generator=gen)
+    if restarts:
+        ctrl = ctrl.batched(restarts, generator=gen)
+    m0 = 0.4 * torch.randn(*init_lead, D, generator=gen, dtype=DT)
+    A = torch.randn(D, D, generator=gen, dtype=DT)
+    S0 = 0.05 * torch.eye(D, dtype=DT) + 0.02 * A @ A.T
+    cost = SaturatingCost(torch.ones(D, dtype=DT), torch.eye(D, dtype=DT))
+    return PILCO(model, ctrl, cost, horizon, m0, S0, features=features), ctrl
+
+
+FEATURE_CASES = {
+    "one-angle": {},  # cart-pole's features: [x, ẋ, θ̇, sin θ, cos θ]
+    "two-angles": {"angles": (1, 3)},
+    "angles-and-raw-angle": {  # the controller also reads a raw angle; the GP a subset
+        "angles": (1, 3),
+        "policy_dims": (0, 1, 2, 3, 4, 5, 7),
+        "model_dims": (0, 2, 4, 5, 6, 7),
+    },
+    "three-angles-sin": {"angles": (0, 2, 3), "squash": "sin"},
+    "no-angles-subsets": {"angles": (), "policy_dims": (0, 2, 3), "model_dims": (1, 2, 3)},
+    "batch": {"angles": (1, 3), "restarts": 3, "init_lead": (2,)},
+}
+
+
+@pytest.mark.parametrize("case", list(FEATURE_CASES), ids=list(FEATURE_CASES))
+def test_rollout_through_state_features_matches_the_composed_torch_path(case):
+    """Values and gradients (initial distribution and controller) of a rollout whose controller
+    and GP read sine/cosine features: the fused operation against autograd through the composed
+    torch path (trig.py's moments, the torch SE moment matching)."""
+    pilco, ctrl = _feature_problem(**FEATURE_CASES[case])
+    m0, S0 = pilco.initial_mean.clone(), pilco.initial_cov.clone()
+
+    def run(mode: str) -> list[torch.Tensor]:
+        ctrl.zero_grad()
+        mean0, cov0 = m0.clone().requires_grad_(), S0.clone().requires_grad_()
+        pilco.initial_mean, pilco.initial_cov = mean0, cov0
+        with _mode(mode):
+            means, covs = pilco.propagate()
+            J = pilco.trajectory_cost(means, covs)
+        gen = torch.Generator().manual_seed(2)
+        loss = (
+            J.sum()
+            + (means * torch.randn(means.shape, generator=gen, dtype=DT)).sum()
+            + (covs * torch.randn(covs.shape, generator=gen, dtype=DT)).sum()
+        )
+        loss.backward()
+        grads = [mean0.grad, cov0.grad] + [p.grad.clone() for p in ctrl.parameters()]
+        return [means.detach(), covs.detach(), *grads]
+
+    with _counting_rollouts() as calls:
+        got = run("fused")
+    assert calls["n"] == 1
+    want = run("torch")
+    names = ["means", "covs", "d m0", "d S0"] + [f"d {n}" for n, _ in ctrl.named_parameters()]
+    for name, g, w in zip(names, got, want, strict=True):
+        _close(g, w, name, rtol=1e-10)
+
+
+def test_single_fused_step_through_features_matches_composed_step_including_model_gradients():
+    pilco, ctrl = _feature_problem(angles=(1, 3), n=12)
+    g = pilco.model.posterior_terms()
+    model_leaves = [
+        t.detach().clone().requires_grad_()
+        for t in (g.inputs, g.inv_lengthscales, g.log_signal_variance, g.beta)
+    ]
+    m0 = pilco.initial_mean.clone().requires_grad_()
+    S0 = pilco.initial_cov.clone().requires_grad_()
+    leaves = [m0, S0, *ctrl.parameters(), *model_leaves]
+
+    def run(mode: str) -> list[torch.Tensor]:
+        with _mode(mode), _counting_rollouts() as calls:
+            terms = SETerms(*model_leaves, g.inv_k)
+            m1, S1 = propagate_step(m0, S0, ctrl.moment_matcher(), terms, pilco.features)
+        assert calls["n"] == (1 if mode == "fused" else 0)
+        gen = torch.Generator().manual_seed(3)
+        loss = sum((o * torch.randn(o.shape, generator=gen, dtype=DT)).sum() for o in (m1, S1))
+        return [m1.detach(), S1.detach(), *torch.autograd.grad(loss, leaves)]
+
+    for i, (got, want) in enumerate(zip(run("fused"), run("torch"), strict=True)):
+        _close(got, want, f"output {i}", rtol=1e-10)
+
+
+def test_rollout_through_features_gradcheck():
+    """Finite differences of the fused operation alone (the sine/cosine moments' hand-derived
+    backward included): two angles, one of them also read raw by the controller."""
+    pilco, ctrl = _feature_problem(
+        angles=(1, 3), policy_dims=(0, 2, 3, 4, 5, 6, 7), n=8, horizon=3, seed=5
+    )
+    terms = ctrl._terms()
+    g = pilco.model.posterior_terms()
+    ctrl_leaves = [
+        t.detach().clone().requires_grad_()
+        for t in (terms.inputs, terms.inv_lengthscales, terms.log_signal_variance, terms.beta)
+    ]
+
+    def fn(m, S, cX, cil, clsf, cbeta):
+        S = 0.5 * (S + S.transpose(-1, -2))
+        out = fused_step.fused_rollout(
+            m, S, SETerms(cX, cil, clsf, cbeta, None), ctrl.max_action, "sat", g, 3, pilco.features
+        )
+        assert out is not None
+        return out[0], out[1]
+
+    m0 = pilco.initial_mean.clone().requires_grad_()
+    S0 = pilco.initial_cov.clone().requires_grad_()
+    assert torch.autograd.gradcheck(fn, [m0, S0, *ctrl_leaves])
+
+
+def test_rollout_does_not_apply_to_inputs_that_do_not_match_the_features():
+    pilco, ctrl = _feature_problem()
+    terms = ctrl._terms()
+    other = StateFeatures(4, (1, 3))  # 6 policy features; the controller reads 5
+    out = fused_step.fused_rollout(
+        pilco.initial_mean,
+        pilco.initial_cov,
+        terms,
+        ctrl.max_action,
+        "sat",
+        pilco.model.posterior_terms(),
+        3,
+        other,
+    )
+    assert out is None
