@@ -11,7 +11,7 @@ ones measured on this kind of machine (issue 2).
 
     python benchmarks/bench_propagation.py [--sizes 100 300 1000] [--paths torch kernel fused]
         [--isas auto default avx512] [--models exact sparse-300] [--horizons 20 40 80]
-        [--repeats 5] [--rounds 3] [--threads 2] [--out FILE]
+        [--features none angle] [--repeats 5] [--rounds 3] [--threads 2] [--out FILE]
 
 ``--rounds K`` times every configuration K times, round after round, so that a drift of the
 machine's speed during the run hits all of them alike; a row's ``median_s`` is then the median
@@ -20,6 +20,10 @@ of its rounds' medians (each in ``round_medians_s``).
 ``--isas`` times the C++ paths with each row pass of the ``(n, n)`` kernel: ``auto`` (the
 library's choice: AVX-512 where the CPU has it), ``default`` (the build's AVX2 or baseline pass)
 or ``avx512``; the ``isa`` column says which one ran.
+
+``--features angle`` makes the state's last coordinate an angle, as the cart-pole's: the
+controller and the GP read ``[x_0, x_1, x_2, sin θ, cos θ]`` (PILCO's features, 5 inputs), so each
+step also propagates the sine/cosine moments (``none``, the default, is the configuration above).
 
 ``--models sparse-M`` times the FITC sparse GP (:class:`~safe_pilco.models.SparseMGPR`) with
 ``M`` inducing inputs drawn from the data (sizes below ``M`` are skipped); ``factorise_s`` in the
@@ -51,12 +55,14 @@ def measure(
     path: str,
     model_kind: str = "exact",
     isa: str = "auto",
+    features: str = "none",
 ) -> dict[str, float | int | str]:
     import torch
 
     import safe_pilco.moments.fused_step as fused_step
     import safe_pilco.moments.se as se
     from safe_pilco import MGPR, PILCO, RBFController, SaturatingCost
+    from safe_pilco.features import StateFeatures
     from safe_pilco.models import SparseMGPR
     from safe_pilco.moments.fused import fused_available, set_kernel_isa
 
@@ -72,12 +78,14 @@ def measure(
         isa_used = set_kernel_isa(isa)
     gen = torch.Generator().manual_seed(0)
     D, F = 4, 1
-    X = torch.randn(n, D + F, generator=gen, dtype=torch.float64)
-    Y = 0.1 * torch.sin(X[:, :D] + X[:, D:]) + 0.01 * torch.randn(
+    state_features = StateFeatures(D, (D - 1,) if features == "angle" else ())
+    n_in = len(state_features.model_dims)  # type: ignore[arg-type]
+    X = torch.randn(n, n_in + F, generator=gen, dtype=torch.float64)
+    Y = 0.1 * torch.sin(X[:, :D] + X[:, -1:]) + 0.01 * torch.randn(
         n, D, generator=gen, dtype=torch.float64
     )
     hyper = {
-        "lengthscales": torch.full((D + F,), 1.5),
+        "lengthscales": torch.full((n_in + F,), 1.5),
         "signal_variance": torch.full((D,), 0.01),
         "noise_variance": torch.full((D,), 1e-4),
     }
@@ -85,10 +93,16 @@ def measure(
         model = MGPR(X, Y, **hyper)
     else:  # "sparse-M": FITC with M inducing inputs drawn from the data
         model = SparseMGPR(X, Y, int(model_kind.split("-")[1]), **hyper)
-    controller = RBFController(D, F, 50, max_action=1.0, generator=gen)
+    controller = RBFController(n_in, F, 50, max_action=1.0, generator=gen)
     cost = SaturatingCost(torch.ones(D), torch.eye(D))
     pilco = PILCO(
-        model, controller, cost, horizon, torch.zeros(D), 0.01 * torch.eye(D, dtype=torch.float64)
+        model,
+        controller,
+        cost,
+        horizon,
+        torch.zeros(D),
+        0.01 * torch.eye(D, dtype=torch.float64),
+        features=state_features,
     )
     t_factor = time.perf_counter()
     model.posterior_terms()  # the factorisation is cached across objective evaluations
@@ -107,6 +121,7 @@ def measure(
     return {
         "n": n,
         "model": model_kind,
+        "features": features,
         "horizon": horizon,
         "path": path,
         "isa": isa_used,
@@ -170,14 +185,30 @@ def main() -> None:
     parser.add_argument(
         "--horizons", type=int, nargs="+", help="several horizons (overrides --horizon)"
     )
+    parser.add_argument(
+        "--features",
+        nargs="+",
+        default=["none"],
+        choices=["none", "angle"],
+        help="what the controller and the GP read: the state (none, the default) or, with the "
+        "last coordinate an angle, [x_0, x_1, x_2, sin θ, cos θ] (angle)",
+    )
     parser.add_argument("--worker", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--path", default="torch", help=argparse.SUPPRESS)
     parser.add_argument("--model", default="exact", help=argparse.SUPPRESS)
     parser.add_argument("--isa", default="auto", help=argparse.SUPPRESS)
+    parser.add_argument("--feature", default="none", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker is not None:
         row = measure(
-            args.worker, args.repeats, args.threads, args.horizon, args.path, args.model, args.isa
+            args.worker,
+            args.repeats,
+            args.threads,
+            args.horizon,
+            args.path,
+            args.model,
+            args.isa,
+            args.feature,
         )
         print(json.dumps(row))
         return
@@ -187,9 +218,10 @@ def main() -> None:
     if args.rounds < 1:
         parser.error(f"--rounds: expected a positive count, got {args.rounds}")
     configs = [
-        (horizon, kind, n, path, isa)
+        (horizon, kind, feat, n, path, isa)
         for horizon in args.horizons or [args.horizon]
         for kind in args.models
+        for feat in args.features
         for n in args.sizes
         if kind == "exact" or int(kind[7:]) <= n
         for path in args.paths
@@ -200,10 +232,10 @@ def main() -> None:
     runs: dict[tuple, list[dict]] = {config: [] for config in configs}
     for _ in range(args.rounds):
         for config in configs:
-            horizon, kind, n, path, isa = config
+            horizon, kind, feat, n, path, isa = config
             cmd = [sys.executable, __file__, "--worker", str(n), "--path", path]
             cmd += ["--repeats", str(args.repeats), "--threads", str(args.threads)]
-            cmd += ["--horizon", str(horizon), "--model", kind, "--isa", isa]
+            cmd += ["--horizon", str(horizon), "--model", kind, "--isa", isa, "--feature", feat]
             out = subprocess.run(cmd, check=True, capture_output=True, text=True)
             runs[config].append(json.loads(out.stdout.strip().splitlines()[-1]))
     rows = [_merge_rounds(found) for found in runs.values()]
@@ -211,15 +243,17 @@ def main() -> None:
 
     print(f"expected_cost() + backward, D=4, F=1, RBF 50, float64, {args.threads} threads")
     print(
-        f"{'model':>10} {'T':>4} {'n':>6} {'kernel':>7} {'isa':>8} {'median s':>9} {'min s':>7} "
-        f"{'peak GiB':>9} {'TF s':>6} {'speed-up':>9}"
+        f"{'model':>10} {'features':>8} {'T':>4} {'n':>6} {'kernel':>7} {'isa':>8} "
+        f"{'median s':>9} {'min s':>7} {'peak GiB':>9} {'TF s':>6} {'speed-up':>9}"
     )
     for row in rows:
-        ref = REFERENCE_TF.get(row["n"]) if row["horizon"] == 40 else None
+        plain = row.get("features", "none") == "none"
+        ref = REFERENCE_TF.get(row["n"]) if row["horizon"] == 40 and plain else None
         ratio = f"{ref[0] / row['median_s']:.1f}x" if ref else "-"
         ref_s = f"{ref[0]:.2f}" if ref else "-"
         print(
-            f"{row['model']:>10} {row['horizon']:>4} {row['n']:>6} {row['path']:>7} "
+            f"{row['model']:>10} {row.get('features', 'none'):>8} {row['horizon']:>4} "
+            f"{row['n']:>6} {row['path']:>7} "
             f"{row.get('isa', '-'):>8} "
             f"{row['median_s']:>9.3f} {row['min_s']:>7.3f} {row['peak_rss_gib']:>9.2f} "
             f"{ref_s:>6} {ratio:>9}"
@@ -232,6 +266,7 @@ def main() -> None:
         "threads": args.threads,
         "horizons": args.horizons or [args.horizon],
         "models": args.models,
+        "features": args.features,
         "repeats": args.repeats,
         "rounds": args.rounds,
         "reference_tf_s_gib": {str(k): v for k, v in REFERENCE_TF.items()},

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import runpy
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -120,6 +122,23 @@ def test_propagation_rounds_merge_into_one_row_per_configuration():
     assert row["median_s"] == 0.2 and row["min_s"] == 0.09 and row["peak_rss_gib"] == 0.4
     assert row["round_medians_s"] == [0.3, 0.1, 0.2]
     assert row["n"] == 300 and row["path"] == "fused"
+
+
+def test_propagation_benchmark_times_the_state_and_its_angle_features(tmp_path):
+    """A tiny run of the script: one row per feature map, each with its own label."""
+    out = tmp_path / "propagation.json"
+    cmd = [sys.executable, str(REPO / "benchmarks" / "bench_propagation.py"), "--sizes", "20"]
+    cmd += ["--paths", "fused", "--features", "none", "angle", "--repeats", "1"]
+    cmd += ["--horizon", "2", "--threads", "1", "--out", str(out)]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    rows = json.loads(out.read_text())["rows"]
+    assert [(r["features"], r["n"], r["path"]) for r in rows] == [
+        ("none", 20, "fused"),
+        ("angle", 20, "fused"),
+    ]
+    assert all(r["median_s"] > 0 for r in rows)
+    assert "   angle" in done.stdout
 
 
 def test_scaling_figure_joins_several_exact_files(plot_scaling, tmp_path):
