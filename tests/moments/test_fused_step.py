@@ -464,7 +464,7 @@ def test_rollout_through_state_features_matches_the_composed_torch_path(case):
     want = run("torch")
     names = ["means", "covs", "d m0", "d S0"] + [f"d {n}" for n, _ in ctrl.named_parameters()]
     for name, g, w in zip(names, got, want, strict=True):
-        _close(g, w, name, rtol=1e-10)
+        _close(g, w, name)
 
 
 def test_single_fused_step_through_features_matches_composed_step_including_model_gradients():
@@ -488,7 +488,7 @@ def test_single_fused_step_through_features_matches_composed_step_including_mode
         return [m1.detach(), S1.detach(), *torch.autograd.grad(loss, leaves)]
 
     for i, (got, want) in enumerate(zip(run("fused"), run("torch"), strict=True)):
-        _close(got, want, f"output {i}", rtol=1e-10)
+        _close(got, want, f"output {i}")
 
 
 def test_rollout_through_features_gradcheck():
