@@ -1388,8 +1388,10 @@ std::vector<at::Tensor> pilco_rollout_backward(
 }
 
 void register_se_moments(pybind11::module& m) {
+  // module_local: two builds of the extension (flavours, checkouts) can be loaded in one process.
   pybind11::class_<RolloutState, std::shared_ptr<RolloutState>>(
-      m, "RolloutState", "Saved tensors of pilco_rollout_forward (opaque)");
+      m, "RolloutState", "Saved tensors of pilco_rollout_forward (opaque)",
+      pybind11::module_local());
   m.def("se_moments_forward", &se_moments_forward, "SE moment matching, forward",
         pybind11::call_guard<pybind11::gil_scoped_release>());
   m.def("se_moments_backward", &se_moments_backward, "SE moment matching, backward",
