@@ -116,8 +116,8 @@ struct Sizes {
   int64_t L, Lt, n, E, D, P;
 };
 
-// f(std::integral_constant<int, E>{}) for the input dimensions of most models (state plus
-// action, 2 to 8), f(std::integral_constant<int, 0>{}) for any other: the functions below take
+// f(std::integral_constant<int, E>{}) for the input dimensions of most models (state or its
+// features plus action, 2 to 10), f(std::integral_constant<int, 0>{}) for any other: the functions below take
 // it as EC, and with EC > 0 their loops over E have compile-time bounds (unrolled; this about
 // halved the rollout's backward pass at n = 300 and n = 1000).
 template <typename F>
@@ -130,6 +130,8 @@ void dispatch_dim(int64_t E, F&& f) {
     case 6: f(std::integral_constant<int, 6>{}); break;
     case 7: f(std::integral_constant<int, 7>{}); break;
     case 8: f(std::integral_constant<int, 8>{}); break;
+    case 9: f(std::integral_constant<int, 9>{}); break;
+    case 10: f(std::integral_constant<int, 10>{}); break;
     default: f(std::integral_constant<int, 0>{}); break;
   }
 }

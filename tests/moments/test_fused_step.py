@@ -430,6 +430,14 @@ FEATURE_CASES = {
     "three-angles-sin": {"angles": (0, 2, 3), "squash": "sin"},
     "no-angles-subsets": {"angles": (), "policy_dims": (0, 2, 3), "model_dims": (1, 2, 3)},
     "batch": {"angles": (1, 3), "restarts": 3, "init_lead": (2,)},
+    # wide inputs (the compile-time loops' largest sizes): GP inputs E = 9, controller 8 ...
+    "four-angles": {"angles": (0, 1, 2, 3)},
+    # ... and both E = 10 (raw angles read too)
+    "four-angles-wide": {
+        "angles": (0, 1, 2, 3),
+        "policy_dims": tuple(range(10)),
+        "model_dims": tuple(range(9)),
+    },
 }
 
 
