@@ -11,7 +11,8 @@ ones measured on this kind of machine (issue 2).
 
     python benchmarks/bench_propagation.py [--sizes 100 300 1000] [--paths torch kernel fused]
         [--isas auto default avx512] [--models exact sparse-300] [--horizons 20 40 80]
-        [--features none angle] [--repeats 5] [--rounds 3] [--threads 2] [--out FILE]
+        [--features none angle angles2] [--state-dim 4] [--basis 50] [--repeats 5] [--rounds 3]
+        [--threads 2] [--out FILE]
 
 ``--rounds K`` times every configuration K times, round after round, so that a drift of the
 machine's speed during the run hits all of them alike; a row's ``median_s`` is then the median
@@ -23,7 +24,10 @@ or ``avx512``; the ``isa`` column says which one ran.
 
 ``--features angle`` makes the state's last coordinate an angle, as the cart-pole's: the
 controller and the GP read ``[x_0, x_1, x_2, sin θ, cos θ]`` (PILCO's features, 5 inputs), so each
-step also propagates the sine/cosine moments (``none``, the default, is the configuration above).
+step also propagates the sine/cosine moments (``none``, the default, is the configuration above);
+``angles2`` makes the last two coordinates angles. ``--state-dim`` and ``--basis`` change the
+state dim and the RBF controller's size: the cart-double-pendulum's shape is ``--state-dim 6
+--features angles2 --basis 200 --horizon 100`` (GP inputs: 4 + 4 features and the action).
 
 ``--models sparse-M`` times the FITC sparse GP (:class:`~safe_pilco.models.SparseMGPR`) with
 ``M`` inducing inputs drawn from the data (sizes below ``M`` are skipped); ``factorise_s`` in the
@@ -56,6 +60,8 @@ def measure(
     model_kind: str = "exact",
     isa: str = "auto",
     features: str = "none",
+    state_dim: int = 4,
+    basis: int = 50,
 ) -> dict[str, float | int | str]:
     import torch
 
@@ -77,8 +83,9 @@ def measure(
             raise SystemExit("the fused kernel is not available on this machine")
         isa_used = set_kernel_isa(isa)
     gen = torch.Generator().manual_seed(0)
-    D, F = 4, 1
-    state_features = StateFeatures(D, (D - 1,) if features == "angle" else ())
+    D, F = state_dim, 1
+    angles = {"none": 0, "angle": 1, "angles2": 2}[features]
+    state_features = StateFeatures(D, tuple(range(D - angles, D)))
     n_in = len(state_features.model_dims)  # type: ignore[arg-type]
     X = torch.randn(n, n_in + F, generator=gen, dtype=torch.float64)
     Y = 0.1 * torch.sin(X[:, :D] + X[:, -1:]) + 0.01 * torch.randn(
@@ -93,7 +100,7 @@ def measure(
         model = MGPR(X, Y, **hyper)
     else:  # "sparse-M": FITC with M inducing inputs drawn from the data
         model = SparseMGPR(X, Y, int(model_kind.split("-")[1]), **hyper)
-    controller = RBFController(n_in, F, 50, max_action=1.0, generator=gen)
+    controller = RBFController(n_in, F, basis, max_action=1.0, generator=gen)
     cost = SaturatingCost(torch.ones(D), torch.eye(D))
     pilco = PILCO(
         model,
@@ -122,6 +129,8 @@ def measure(
         "n": n,
         "model": model_kind,
         "features": features,
+        "state_dim": state_dim,
+        "basis": basis,
         "horizon": horizon,
         "path": path,
         "isa": isa_used,
@@ -189,9 +198,14 @@ def main() -> None:
         "--features",
         nargs="+",
         default=["none"],
-        choices=["none", "angle"],
+        choices=["none", "angle", "angles2"],
         help="what the controller and the GP read: the state (none, the default) or, with the "
-        "last coordinate an angle, [x_0, x_1, x_2, sin θ, cos θ] (angle)",
+        "last coordinate an angle (angle) or the last two (angles2), the other coordinates and "
+        "the angles' sines and cosines",
+    )
+    parser.add_argument("--state-dim", type=int, default=4, help="state dim (default 4)")
+    parser.add_argument(
+        "--basis", type=int, default=50, help="RBF controller basis functions (default 50)"
     )
     parser.add_argument("--worker", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--path", default="torch", help=argparse.SUPPRESS)
@@ -209,12 +223,18 @@ def main() -> None:
             args.model,
             args.isa,
             args.feature,
+            args.state_dim,
+            args.basis,
         )
         print(json.dumps(row))
         return
     for kind in args.models:
         if kind != "exact" and not (kind.startswith("sparse-") and kind[7:].isdigit()):
             parser.error(f"--models: expected 'exact' or 'sparse-M', got {kind!r}")
+    if args.state_dim < 2 or args.basis < 1:
+        parser.error(
+            f"--state-dim: expected >= 2 and --basis >= 1, got {args.state_dim} and {args.basis}"
+        )
     if args.rounds < 1:
         parser.error(f"--rounds: expected a positive count, got {args.rounds}")
     configs = [
@@ -236,18 +256,23 @@ def main() -> None:
             cmd = [sys.executable, __file__, "--worker", str(n), "--path", path]
             cmd += ["--repeats", str(args.repeats), "--threads", str(args.threads)]
             cmd += ["--horizon", str(horizon), "--model", kind, "--isa", isa, "--feature", feat]
+            cmd += ["--state-dim", str(args.state_dim), "--basis", str(args.basis)]
             out = subprocess.run(cmd, check=True, capture_output=True, text=True)
             runs[config].append(json.loads(out.stdout.strip().splitlines()[-1]))
     rows = [_merge_rounds(found) for found in runs.values()]
     import torch
 
-    print(f"expected_cost() + backward, D=4, F=1, RBF 50, float64, {args.threads} threads")
+    print(
+        f"expected_cost() + backward, D={args.state_dim}, F=1, RBF {args.basis}, float64, "
+        f"{args.threads} threads"
+    )
     print(
         f"{'model':>10} {'features':>8} {'T':>4} {'n':>6} {'kernel':>7} {'isa':>8} "
         f"{'median s':>9} {'min s':>7} {'peak GiB':>9} {'TF s':>6} {'speed-up':>9}"
     )
     for row in rows:
-        plain = row.get("features", "none") == "none"
+        shape = (row.get("features", "none"), row.get("state_dim", 4), row.get("basis", 50))
+        plain = shape == ("none", 4, 50)  # the configuration the TF times are for
         ref = REFERENCE_TF.get(row["n"]) if row["horizon"] == 40 and plain else None
         ratio = f"{ref[0] / row['median_s']:.1f}x" if ref else "-"
         ref_s = f"{ref[0]:.2f}" if ref else "-"
@@ -264,6 +289,8 @@ def main() -> None:
         "python": platform.python_version(),
         "machine": platform.machine(),
         "threads": args.threads,
+        "state_dim": args.state_dim,
+        "basis": args.basis,
         "horizons": args.horizons or [args.horizon],
         "models": args.models,
         "features": args.features,

@@ -141,6 +141,20 @@ def test_propagation_benchmark_times_the_state_and_its_angle_features(tmp_path):
     assert "   angle" in done.stdout
 
 
+def test_propagation_benchmark_takes_the_state_dim_and_the_controller_size(tmp_path):
+    out = tmp_path / "propagation.json"
+    cmd = [sys.executable, str(REPO / "benchmarks" / "bench_propagation.py"), "--sizes", "15"]
+    cmd += ["--paths", "fused", "--features", "angles2", "--state-dim", "5", "--basis", "7"]
+    cmd += ["--repeats", "1", "--horizon", "2", "--threads", "1", "--out", str(out)]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    (row,) = json.loads(out.read_text())["rows"]
+    assert (row["features"], row["state_dim"], row["basis"]) == ("angles2", 5, 7)
+    assert "D=5, F=1, RBF 7" in done.stdout
+    bad = subprocess.run([*cmd[:2], "--state-dim", "1"], capture_output=True, text=True)
+    assert bad.returncode == 2 and "--state-dim: expected >= 2" in bad.stderr
+
+
 def test_scaling_figure_joins_several_exact_files(plot_scaling, tmp_path):
     small = _write(tmp_path / "a.json", [_row(100, s=0.1)], {"100": [0.28, 0.9]})
     large = _write(tmp_path / "b.json", [_row(3000, s=9.0)])
