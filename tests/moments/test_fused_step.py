@@ -256,23 +256,21 @@ def test_rollout_matches_the_composed_torch_path(case):
         _close(g, w, name)
 
 
-def test_single_fused_step_matches_composed_step_including_model_gradients():
-    """propagate_step's fused path, with gradients for the initial distribution, the controller
-    and the GP's own terms (all inputs of the operation)."""
-    pilco, ctrl = _problem(squash="sat", max_action=1.5, n=15)
+def _check_single_step_against_composed(pilco, ctrl, m0, S0) -> None:
+    """propagate_step's fused path against the composed torch path, with gradients for the
+    initial distribution, the controller and the GP's own terms (all inputs of the operation)."""
     g = pilco.model.posterior_terms()
     model_leaves = [
         t.detach().clone().requires_grad_()
         for t in (g.inputs, g.inv_lengthscales, g.log_signal_variance, g.beta)
     ]
-    m0 = torch.tensor([0.1, -0.2, 0.05], dtype=DT, requires_grad=True)
-    S0 = (0.04 * torch.eye(3, dtype=DT) + 0.01).requires_grad_()
     leaves = [m0, S0, *ctrl.parameters(), *model_leaves]
 
     def run(mode: str) -> list[torch.Tensor]:
-        with _mode(mode):
+        with _mode(mode), _counting_rollouts() as calls:
             terms = SETerms(*model_leaves, g.inv_k)
-            m1, S1 = propagate_step(m0, S0, ctrl.moment_matcher(), terms)
+            m1, S1 = propagate_step(m0, S0, ctrl.moment_matcher(), terms, pilco.features)
+        assert calls["n"] == (1 if mode == "fused" else 0)
         gen = torch.Generator().manual_seed(3)
         loss = sum((o * torch.randn(o.shape, generator=gen, dtype=DT)).sum() for o in (m1, S1))
         return [m1.detach(), S1.detach(), *torch.autograd.grad(loss, leaves)]
@@ -281,11 +279,11 @@ def test_single_fused_step_matches_composed_step_including_model_gradients():
         _close(got, want, f"output {i}")
 
 
-def test_rollout_gradcheck():
-    pilco, ctrl = _problem(n=8, squash="sat", max_action=1.0, horizon=3, seed=5)
+def _rollout_gradcheck(pilco, ctrl, horizon: int) -> None:
+    """gradcheck of the fused rollout alone in the initial distribution and the controller's
+    terms (the squashing is ``sat``)."""
     terms = ctrl._terms()
     g = pilco.model.posterior_terms()
-    m0, S0 = pilco.initial_mean.clone(), pilco.initial_cov.clone()
     ctrl_leaves = [
         t.detach().clone().requires_grad_()
         for t in (terms.inputs, terms.inv_lengthscales, terms.log_signal_variance, terms.beta)
@@ -294,13 +292,33 @@ def test_rollout_gradcheck():
     def fn(m, S, cX, cil, clsf, cbeta):
         S = 0.5 * (S + S.transpose(-1, -2))
         out = fused_step.fused_rollout(
-            m, S, SETerms(cX, cil, clsf, cbeta, None), ctrl.max_action, "sat", g, 3
+            m,
+            S,
+            SETerms(cX, cil, clsf, cbeta, None),
+            ctrl.max_action,
+            "sat",
+            g,
+            horizon,
+            pilco.features,
         )
         assert out is not None
         return out[0], out[1]
 
-    inputs = [m0.requires_grad_(), S0.requires_grad_(), *ctrl_leaves]
-    assert torch.autograd.gradcheck(fn, inputs)
+    m0 = pilco.initial_mean.clone().requires_grad_()
+    S0 = pilco.initial_cov.clone().requires_grad_()
+    assert torch.autograd.gradcheck(fn, [m0, S0, *ctrl_leaves])
+
+
+def test_single_fused_step_matches_composed_step_including_model_gradients():
+    pilco, ctrl = _problem(squash="sat", max_action=1.5, n=15)
+    m0 = torch.tensor([0.1, -0.2, 0.05], dtype=DT, requires_grad=True)
+    S0 = (0.04 * torch.eye(3, dtype=DT) + 0.01).requires_grad_()
+    _check_single_step_against_composed(pilco, ctrl, m0, S0)
+
+
+def test_rollout_gradcheck():
+    pilco, ctrl = _problem(n=8, squash="sat", max_action=1.0, horizon=3, seed=5)
+    _rollout_gradcheck(pilco, ctrl, 3)
 
 
 def test_rollout_backward_twice_with_a_retained_graph_gives_the_same_gradient():
@@ -477,26 +495,9 @@ def test_rollout_through_state_features_matches_the_composed_torch_path(case):
 
 def test_single_fused_step_through_features_matches_composed_step_including_model_gradients():
     pilco, ctrl = _feature_problem(angles=(1, 3), n=12)
-    g = pilco.model.posterior_terms()
-    model_leaves = [
-        t.detach().clone().requires_grad_()
-        for t in (g.inputs, g.inv_lengthscales, g.log_signal_variance, g.beta)
-    ]
     m0 = pilco.initial_mean.clone().requires_grad_()
     S0 = pilco.initial_cov.clone().requires_grad_()
-    leaves = [m0, S0, *ctrl.parameters(), *model_leaves]
-
-    def run(mode: str) -> list[torch.Tensor]:
-        with _mode(mode), _counting_rollouts() as calls:
-            terms = SETerms(*model_leaves, g.inv_k)
-            m1, S1 = propagate_step(m0, S0, ctrl.moment_matcher(), terms, pilco.features)
-        assert calls["n"] == (1 if mode == "fused" else 0)
-        gen = torch.Generator().manual_seed(3)
-        loss = sum((o * torch.randn(o.shape, generator=gen, dtype=DT)).sum() for o in (m1, S1))
-        return [m1.detach(), S1.detach(), *torch.autograd.grad(loss, leaves)]
-
-    for i, (got, want) in enumerate(zip(run("fused"), run("torch"), strict=True)):
-        _close(got, want, f"output {i}")
+    _check_single_step_against_composed(pilco, ctrl, m0, S0)
 
 
 def test_rollout_through_features_gradcheck():
@@ -505,24 +506,7 @@ def test_rollout_through_features_gradcheck():
     pilco, ctrl = _feature_problem(
         angles=(1, 3), policy_dims=(0, 2, 3, 4, 5, 6, 7), n=8, horizon=3, seed=5
     )
-    terms = ctrl._terms()
-    g = pilco.model.posterior_terms()
-    ctrl_leaves = [
-        t.detach().clone().requires_grad_()
-        for t in (terms.inputs, terms.inv_lengthscales, terms.log_signal_variance, terms.beta)
-    ]
-
-    def fn(m, S, cX, cil, clsf, cbeta):
-        S = 0.5 * (S + S.transpose(-1, -2))
-        out = fused_step.fused_rollout(
-            m, S, SETerms(cX, cil, clsf, cbeta, None), ctrl.max_action, "sat", g, 3, pilco.features
-        )
-        assert out is not None
-        return out[0], out[1]
-
-    m0 = pilco.initial_mean.clone().requires_grad_()
-    S0 = pilco.initial_cov.clone().requires_grad_()
-    assert torch.autograd.gradcheck(fn, [m0, S0, *ctrl_leaves])
+    _rollout_gradcheck(pilco, ctrl, 3)
 
 
 def test_rollout_does_not_apply_to_inputs_that_do_not_match_the_features():
