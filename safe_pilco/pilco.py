@@ -267,9 +267,9 @@ class PILCO:
             prediction is not finite.
 
         Where :func:`~safe_pilco.moments.fused_step.fused_rollout` applies (an RBF controller,
-        an SE GP, CPU; with or without state features) the ``T`` steps are one C++ operation and one autograd
-        node; otherwise, or when a step's covariance needed :func:`psd_guard`, they are
-        :func:`propagate_step` in a loop.
+        an SE GP, CPU; with or without state features) the ``T`` steps are one C++ operation and
+        one autograd node; otherwise, or when a step's covariance needed :func:`psd_guard`, they
+        are :func:`propagate_step` in a loop.
         """
         steps = self.horizon if horizon is None else int(horizon)
         try:

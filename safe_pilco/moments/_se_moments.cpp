@@ -117,9 +117,9 @@ struct Sizes {
 };
 
 // f(std::integral_constant<int, E>{}) for the input dimensions of most models (state or its
-// features plus action, 2 to 10), f(std::integral_constant<int, 0>{}) for any other: the functions below take
-// it as EC, and with EC > 0 their loops over E have compile-time bounds (unrolled; this about
-// halved the rollout's backward pass at n = 300 and n = 1000).
+// features plus action, 2 to 10), f(std::integral_constant<int, 0>{}) for any other: the
+// functions below take it as EC, and with EC > 0 their loops over E have compile-time bounds
+// (unrolled; this about halved the rollout's backward pass at n = 300 and n = 1000).
 template <typename F>
 void dispatch_dim(int64_t E, F&& f) {
   switch (E) {

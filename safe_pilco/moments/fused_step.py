@@ -5,8 +5,9 @@ compute for an RBF-network (SE-ARD) controller with ``sin``/``sat`` saturation o
 SE-ARD GP dynamics model, reading the state itself or its features ``φ = [x, sin θ, cos θ]``
 (:class:`~safe_pilco.features.StateFeatures`) — per step the features' moments, controller moment
 matching, squashing, the joint feature-action Gaussian, the GP moment matching and the state
-update — in one C++ forward pass (``_se_moments.cpp``: ``pilco_rollout_forward``) with a hand-derived backward
-pass through time (``pilco_rollout_backward``); :func:`fused_propagate_step` is its one-step case.
+update — in one C++ forward pass (``_se_moments.cpp``: ``pilco_rollout_forward``) with a
+hand-derived backward pass through time (``pilco_rollout_backward``); :func:`fused_propagate_step`
+is its one-step case.
 At ``n <= 300`` training points a composed torch step is mostly per-operation overhead (~500
 operations forward and as many backward); this is one autograd node for the whole horizon.
 
