@@ -51,37 +51,23 @@ from pathlib import Path
 REFERENCE_TF = {100: (0.28, 0.9), 300: (1.5, 2.1), 1000: (22.8, 14.3)}
 
 
-def measure(
+def build_pilco(
     n: int,
-    repeats: int,
-    threads: int,
     horizon: int,
-    path: str,
     model_kind: str = "exact",
-    isa: str = "auto",
     features: str = "none",
     state_dim: int = 4,
     basis: int = 50,
-) -> dict[str, float | int | str]:
+):
+    """The benchmark's problem: a ``PILCO`` with an exact (or ``sparse-M``) GP of ``n`` transitions
+    of a smooth synthetic model, an RBF controller of ``basis`` functions and, with ``features``
+    ``angle``/``angles2``, the last one or two state coordinates as angles."""
     import torch
 
-    import safe_pilco.moments.fused_step as fused_step
-    import safe_pilco.moments.se as se
     from safe_pilco import MGPR, PILCO, RBFController, SaturatingCost
     from safe_pilco.features import StateFeatures
     from safe_pilco.models import SparseMGPR
-    from safe_pilco.moments.fused import fused_available, set_kernel_isa
 
-    torch.set_num_threads(threads)
-    # torch: no C++ at all; kernel: only the (n, n) pass in C++ (the default of sessions 1-2);
-    # fused: the whole rollout as one C++ operation with a hand-derived backward.
-    se.USE_FUSED = path in ("kernel", "fused")
-    se.USE_FUSED_MOMENTS = fused_step.USE_FUSED_STEP = path == "fused"
-    isa_used = "-"
-    if path != "torch":
-        if not fused_available():
-            raise SystemExit("the fused kernel is not available on this machine")
-        isa_used = set_kernel_isa(isa)
     gen = torch.Generator().manual_seed(0)
     D, F = state_dim, 1
     angles = {"none": 0, "angle": 1, "angles2": 2}[features]
@@ -102,7 +88,7 @@ def measure(
         model = SparseMGPR(X, Y, int(model_kind.split("-")[1]), **hyper)
     controller = RBFController(n_in, F, basis, max_action=1.0, generator=gen)
     cost = SaturatingCost(torch.ones(D), torch.eye(D))
-    pilco = PILCO(
+    return PILCO(
         model,
         controller,
         cost,
@@ -111,6 +97,38 @@ def measure(
         0.01 * torch.eye(D, dtype=torch.float64),
         features=state_features,
     )
+
+
+def measure(
+    n: int,
+    repeats: int,
+    threads: int,
+    horizon: int,
+    path: str,
+    model_kind: str = "exact",
+    isa: str = "auto",
+    features: str = "none",
+    state_dim: int = 4,
+    basis: int = 50,
+) -> dict[str, float | int | str]:
+    import torch
+
+    import safe_pilco.moments.fused_step as fused_step
+    import safe_pilco.moments.se as se
+    from safe_pilco.moments.fused import fused_available, set_kernel_isa
+
+    torch.set_num_threads(threads)
+    # torch: no C++ at all; kernel: only the (n, n) pass in C++ (the default of sessions 1-2);
+    # fused: the whole rollout as one C++ operation with a hand-derived backward.
+    se.USE_FUSED = path in ("kernel", "fused")
+    se.USE_FUSED_MOMENTS = fused_step.USE_FUSED_STEP = path == "fused"
+    isa_used = "-"
+    if path != "torch":
+        if not fused_available():
+            raise SystemExit("the fused kernel is not available on this machine")
+        isa_used = set_kernel_isa(isa)
+    pilco = build_pilco(n, horizon, model_kind, features, state_dim, basis)
+    model, controller = pilco.model, pilco.controller
     t_factor = time.perf_counter()
     model.posterior_terms()  # the factorisation is cached across objective evaluations
     t_factor = time.perf_counter() - t_factor

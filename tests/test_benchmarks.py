@@ -161,3 +161,41 @@ def test_scaling_figure_joins_several_exact_files(plot_scaling, tmp_path):
     _fig, data = plot_scaling["plot_scaling"]([small, large], None, None)
     assert data["curves"]["exact, fused rollout (default)"][:2] == ([100.0, 3000.0], [0.1, 9.0])
     assert data["reference"] == {100: (0.28, 0.9)}
+
+
+@pytest.fixture(scope="module")
+def ab_builds():
+    return runpy.run_path(str(REPO / "benchmarks" / "ab_builds.py"), run_name="ab_builds")
+
+
+def test_ab_builds_finds_the_one_extension_file(ab_builds, tmp_path):
+    find = ab_builds["find_build"]
+    one = (
+        tmp_path / "a" / "safe_pilco_fused_avx2_0123456789" / "safe_pilco_fused_avx2_0123456789.so"
+    )
+    one.parent.mkdir(parents=True)
+    one.write_bytes(b"")
+    assert find(tmp_path / "a") == one and find(one) == one
+    with pytest.raises(ValueError, match=r"expected one safe_pilco_fused_\*\.so .* found 0"):
+        find(tmp_path / "missing")
+    two = tmp_path / "a" / "other" / "safe_pilco_fused_base_9876543210.so"
+    two.parent.mkdir()
+    two.write_bytes(b"")
+    with pytest.raises(ValueError, match="found 2"):
+        find(tmp_path / "a")
+
+
+def test_ab_builds_times_both_builds_alternately(ab_builds, fused_kernel):
+    """The same build on both sides: both timed, and their covariances identical."""
+    bench = runpy.run_path(str(REPO / "benchmarks" / "bench_propagation.py"), run_name="bench")
+    pilco = bench["build_pilco"](12, 3, "exact", "angle", 4, 6)
+    row = ab_builds["compare"]({"this": fused_kernel, "other": fused_kernel}, pilco, 2)
+    for name in ("this", "other"):
+        assert row[name]["forward_ms"] > 0 and row[name]["backward_ms"] > 0
+    assert row["max_abs_cov_difference"] == 0.0
+
+
+def test_ab_builds_refuses_this_checkouts_own_build(fused_kernel):
+    cmd = [sys.executable, str(REPO / "benchmarks" / "ab_builds.py"), "--other"]
+    done = subprocess.run([*cmd, fused_kernel.__file__], capture_output=True, text=True)
+    assert done.returncode == 2 and "is this checkout's own build" in done.stderr
