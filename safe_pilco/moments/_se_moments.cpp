@@ -893,42 +893,43 @@ struct StepFeatures {
   }
 };
 
-// Moments of phi = [x, sin th, cos th] for x ~ N(m, S) (D dims; trig.py's trig_moments, whose
-// entries it reads and writes alike): mp (Dp), Sp (Dp x Dp), Cx = Cov[x, phi] (D x Dp).
+// The Gaussian v = [th, th + pi/2] (2K dims) whose sines are the features' sines and cosines:
+// mean mv, cov Cv with every block S[th, th] (as sine_inputs does for the squashing). Cv[K + j, i]
+// reads S[th_i, th_j], the entry trig.py's Cov[cos th_j, sin th_i] reads, so that the gradients
+// land on the same entries of S.
+template <typename st>
+void angle_sines(const st* m, const st* S, int64_t D, const std::vector<int64_t>& A, st* mv,
+                 st* Cv) {
+  const int64_t K = static_cast<int64_t>(A.size()), K2 = 2 * K;
+  const st half_pi = st(1.5707963267948966);
+  for (int64_t a = 0; a < K2; ++a) mv[a] = m[A[a % K]] + (a < K ? st(0) : half_pi);
+  for (int64_t a = 0; a < K2; ++a)
+    for (int64_t b = 0; b < K2; ++b)
+      Cv[a * K2 + b] = a >= K && b < K ? S[A[b] * D + A[a - K]] : S[A[a % K] * D + A[b % K]];
+}
+
+// Moments of phi = [x, sin th, cos th] for x ~ N(m, S) (D dims; trig.py's trig_moments):
+// mp (Dp), Sp (Dp x Dp), Cx = Cov[x, phi] (D x Dp). The trigonometric block is unit_sine of
+// angle_sines; the cross terms are Stein's Cov[x, sin th] = S[:, th] E[cos th] and
+// Cov[x, cos th] = -S[:, th] E[sin th].
 template <typename st>
 void trig_forward(const st* m, const st* S, int64_t D, const std::vector<int64_t>& A, st* mp,
                   st* Sp, st* Cx) {
-  const int64_t K = static_cast<int64_t>(A.size()), Dp = D + 2 * K;
-  std::vector<st> es(K), ec(K);
-  for (int64_t i = 0; i < K; ++i) {
-    const st damp = std::exp(-st(0.5) * S[A[i] * D + A[i]]);
-    es[i] = damp * std::sin(m[A[i]]);
-    ec[i] = damp * std::cos(m[A[i]]);
-  }
+  const int64_t K = static_cast<int64_t>(A.size()), K2 = 2 * K, Dp = D + K2;
+  std::vector<st> mv(K2), Cv(K2 * K2), ms(K2), cs(K2 * K2);
+  angle_sines(m, S, D, A, mv.data(), Cv.data());
+  unit_sine(mv.data(), Cv.data(), K2, ms.data(), cs.data());  // ms = [E sin th, E cos th]
   for (int64_t d = 0; d < D; ++d) mp[d] = m[d];
-  for (int64_t i = 0; i < K; ++i) {
-    mp[D + i] = es[i];
-    mp[D + K + i] = ec[i];
-  }
+  for (int64_t a = 0; a < K2; ++a) mp[D + a] = ms[a];
   for (int64_t r = 0; r < D; ++r) {
     for (int64_t c = 0; c < D; ++c) Sp[r * Dp + c] = Cx[r * Dp + c] = S[r * D + c];
-    for (int64_t i = 0; i < K; ++i) {
-      const st s = S[r * D + A[i]];  // Stein: Cov[x, sin th] = S[:, th] E[cos th], ...
-      Sp[r * Dp + D + i] = Sp[(D + i) * Dp + r] = Cx[r * Dp + D + i] = s * ec[i];
-      Sp[r * Dp + D + K + i] = Sp[(D + K + i) * Dp + r] = Cx[r * Dp + D + K + i] = -s * es[i];
+    for (int64_t a = 0; a < K2; ++a) {
+      const st stein = a < K ? ms[K + a] : -ms[a - K];
+      Sp[r * Dp + D + a] = Sp[(D + a) * Dp + r] = Cx[r * Dp + D + a] = S[r * D + A[a % K]] * stein;
     }
   }
-  for (int64_t i = 0; i < K; ++i)
-    for (int64_t j = 0; j < K; ++j) {
-      const st vs = S[A[i] * D + A[i]] + S[A[j] * D + A[j]], c = S[A[i] * D + A[j]];
-      const st em = std::exp(-st(0.5) * vs + c), ep = std::exp(-st(0.5) * vs - c);
-      const st dif = m[A[i]] - m[A[j]], tot = m[A[i]] + m[A[j]];
-      Sp[(D + i) * Dp + D + j] = st(0.5) * (em * std::cos(dif) - ep * std::cos(tot)) - es[i] * es[j];
-      Sp[(D + K + i) * Dp + D + K + j] =
-          st(0.5) * (em * std::cos(dif) + ep * std::cos(tot)) - ec[i] * ec[j];
-      Sp[(D + i) * Dp + D + K + j] = Sp[(D + K + j) * Dp + D + i] =
-          st(0.5) * (ep * std::sin(tot) + em * std::sin(dif)) - es[i] * ec[j];
-    }
+  for (int64_t a = 0; a < K2; ++a)
+    for (int64_t b = 0; b < K2; ++b) Sp[(D + a) * Dp + D + b] = cs[a * K2 + b];
 }
 
 // Adds to gm (D), gS (D x D) the vector-Jacobian product of trig_forward with the gradients gmp
@@ -936,57 +937,35 @@ void trig_forward(const st* m, const st* S, int64_t D, const std::vector<int64_t
 template <typename st>
 void trig_backward(const st* m, const st* S, int64_t D, const std::vector<int64_t>& A,
                    const st* gmp, const st* gSp, const st* gCx, st* gm, st* gS) {
-  const int64_t K = static_cast<int64_t>(A.size()), Dp = D + 2 * K;
+  const int64_t K = static_cast<int64_t>(A.size()), K2 = 2 * K, Dp = D + K2;
   for (int64_t d = 0; d < D; ++d) gm[d] += gmp[d];
   for (int64_t r = 0; r < D; ++r)
     for (int64_t c = 0; c < D; ++c) gS[r * D + c] += gSp[r * Dp + c] + gCx[r * Dp + c];
   if (K == 0) return;
-  std::vector<st> es(K), ec(K), g_es(K), g_ec(K);
-  for (int64_t i = 0; i < K; ++i) {
-    const st damp = std::exp(-st(0.5) * S[A[i] * D + A[i]]);
-    es[i] = damp * std::sin(m[A[i]]);
-    ec[i] = damp * std::cos(m[A[i]]);
-    g_es[i] = gmp[D + i];
-    g_ec[i] = gmp[D + K + i];
-  }
-  // The blocks S[:, th] E[cos th] and -S[:, th] E[sin th] (twice in Sp, once in Cx).
-  for (int64_t i = 0; i < K; ++i)
+  std::vector<st> mv(K2), Cv(K2 * K2), ms(K2), cs(K2 * K2), g_ms(K2), g_cs(K2 * K2),
+      g_mv(K2, st(0)), g_Cv(K2 * K2, st(0));
+  angle_sines(m, S, D, A, mv.data(), Cv.data());
+  unit_sine(mv.data(), Cv.data(), K2, ms.data(), cs.data());
+  for (int64_t a = 0; a < K2; ++a) g_ms[a] = gmp[D + a];
+  // The Stein blocks S[:, th] E[cos th] and -S[:, th] E[sin th] (twice in Sp, once in Cx).
+  for (int64_t a = 0; a < K2; ++a)
     for (int64_t r = 0; r < D; ++r) {
-      const st hs = gSp[r * Dp + D + i] + gSp[(D + i) * Dp + r] + gCx[r * Dp + D + i];
-      const st hc = gSp[r * Dp + D + K + i] + gSp[(D + K + i) * Dp + r] + gCx[r * Dp + D + K + i];
-      const st s = S[r * D + A[i]];
-      gS[r * D + A[i]] += hs * ec[i] - hc * es[i];
-      g_ec[i] += s * hs;
-      g_es[i] -= s * hc;
+      const st h = gSp[r * Dp + D + a] + gSp[(D + a) * Dp + r] + gCx[r * Dp + D + a];
+      const st stein = a < K ? ms[K + a] : -ms[a - K];
+      gS[r * D + A[a % K]] += h * stein;
+      if (a < K) g_ms[K + a] += S[r * D + A[a]] * h;
+      else g_ms[a - K] -= S[r * D + A[a - K]] * h;
     }
-  // The trigonometric block: second moments minus products of the means.
-  for (int64_t i = 0; i < K; ++i)
-    for (int64_t j = 0; j < K; ++j) {
-      const st Gss = gSp[(D + i) * Dp + D + j], Gcc = gSp[(D + K + i) * Dp + D + K + j];
-      const st Gsc = gSp[(D + i) * Dp + D + K + j] + gSp[(D + K + j) * Dp + D + i];
-      g_es[i] -= Gss * es[j] + Gsc * ec[j];
-      g_es[j] -= Gss * es[i];
-      g_ec[i] -= Gcc * ec[j];
-      g_ec[j] -= Gcc * ec[i] + Gsc * es[i];
-      const st vs = S[A[i] * D + A[i]] + S[A[j] * D + A[j]], c = S[A[i] * D + A[j]];
-      const st em = std::exp(-st(0.5) * vs + c), ep = std::exp(-st(0.5) * vs - c);
-      const st dif = m[A[i]] - m[A[j]], tot = m[A[i]] + m[A[j]];
-      const st cd = std::cos(dif), sd = std::sin(dif), ct = std::cos(tot), stt = std::sin(tot);
-      const st g_em = st(0.5) * ((Gss + Gcc) * cd + Gsc * sd);
-      const st g_ep = st(0.5) * ((Gcc - Gss) * ct + Gsc * stt);
-      const st g_dif = st(0.5) * em * (Gsc * cd - (Gss + Gcc) * sd);
-      const st g_tot = st(0.5) * ep * ((Gss - Gcc) * stt + Gsc * ct);
-      gm[A[i]] += g_dif + g_tot;
-      gm[A[j]] += g_tot - g_dif;
-      const st a = g_em * em, b = g_ep * ep;  // d em / d c = em, d ep / d c = -ep
-      gS[A[i] * D + A[j]] += a - b;
-      gS[A[i] * D + A[i]] -= st(0.5) * (a + b);
-      gS[A[j] * D + A[j]] -= st(0.5) * (a + b);
+  for (int64_t a = 0; a < K2; ++a)
+    for (int64_t b = 0; b < K2; ++b) g_cs[a * K2 + b] = gSp[(D + a) * Dp + D + b];
+  unit_sine_backward(mv.data(), Cv.data(), K2, ms.data(), g_ms.data(), g_cs.data(), g_mv.data(),
+                     g_Cv.data());
+  for (int64_t a = 0; a < K2; ++a) {
+    gm[A[a % K]] += g_mv[a];
+    for (int64_t b = 0; b < K2; ++b) {
+      if (a >= K && b < K) gS[A[b] * D + A[a - K]] += g_Cv[a * K2 + b];
+      else gS[A[a % K] * D + A[b % K]] += g_Cv[a * K2 + b];
     }
-  // E[sin th] = e^{-v/2} sin m, E[cos th] = e^{-v/2} cos m.
-  for (int64_t i = 0; i < K; ++i) {
-    gm[A[i]] += g_es[i] * ec[i] - g_ec[i] * es[i];
-    gS[A[i] * D + A[i]] -= st(0.5) * (g_es[i] * es[i] + g_ec[i] * ec[i]);
   }
 }
 
