@@ -486,7 +486,8 @@ std::vector<at::Tensor> se_moments_backward(
       };
       auto pair_pass = [&](int64_t p0, int64_t p1, PairAcc& acc) {
         std::vector<st> gA(E * E), gB(E * E), work(E * E), g_w(E), g_T(E * E), g_p(E), lam_a(E),
-            lam_b(E), p(E), w(E), av(E), bv(E), ta(E), tbv(E), gv(E), g_t(E), g_a(E), g_b(E);
+            lam_b(E), p(E), w(E), av(E), bv(E), ta(E), tbv(E), gv(E), g_t(E), g_a(E), g_b(E),
+            mom(3 * E * E + 3 * E);
         for (int64_t pp = p0; pp < p1; ++pp) {
           const int64_t a = ia[pp], bo = ib[pp];
           const st gy = g_y[pp];
@@ -511,7 +512,57 @@ std::vector<at::Tensor> se_moments_backward(
           st g_rho_sum = 0, g_s_sum = 0;
           st* g_lam_a = acc.g_lam.data() + a * E;
           st* g_lam_b = acc.g_lam.data() + bo * E;
-          for (int64_t i = 0; i < n; ++i) {
+          if (!need_term_grad) {
+            // Moment form of the row loop below: without the GP's own gradients g_nu is only
+            // summed over the rows (into g_mean), so every row term is a contraction of the
+            // weighted moments N_rho = sum_i g_rho_i nu_i nu_i^T, N_s (the same with g_s),
+            // G_t = sum_i g_t_i nu_i^T, m1_rho = sum_i g_rho_i nu_i, m1_s and sum_i g_t_i:
+            // about 3 E^2 per row instead of 7 E^2. The sum of g_nu goes into row 0, and
+            // g_lam (the lengthscales' gradient, unused without term gradients) is skipped.
+            std::fill(mom.begin(), mom.end(), st(0));
+            st* NR = mom.data();
+            st* NS = NR + E * E;
+            st* Gt = NS + E * E;
+            st* m1r = Gt + E * E;
+            st* m1s = m1r + E;
+            st* stt = m1s + E;
+            for (int64_t i = 0; i < n; ++i) {
+              const st* nui = nu.data() + i * E;
+              const st g_rho = gy * JU[i * k + E];
+              const st g_s = gy * CS[i];
+              g_rho_sum += g_rho;
+              g_s_sum += g_s;
+              for (int64_t e = 0; e < E; ++e) {
+                const st r = g_rho * nui[e], sv = g_s * nui[e], t = gy * JU[i * k + e];
+                m1r[e] += r;
+                m1s[e] += sv;
+                stt[e] += t;
+                for (int64_t f = 0; f < E; ++f) {
+                  NR[e * E + f] += r * nui[f];
+                  NS[e * E + f] += sv * nui[f];
+                  Gt[e * E + f] += t * nui[f];
+                }
+              }
+            }
+            st* gnu0 = acc.g_nu.data();
+            for (int64_t e = 0; e < E; ++e) {
+              st tam = 0, tbm = 0, tst = 0;
+              for (int64_t f = 0; f < E; ++f) {
+                const st Tef = T[e * E + f];
+                tam += Tef * lam_a[f] * m1r[f];  // (T (lam_a o m1_rho))_e
+                tbm += Tef * lam_b[f] * m1s[f];
+                tst += Tef * stt[f];
+                g_T[e * E + f] += Gt[e * E + f] * lam_a[f] +
+                                  half * lam_a[e] * NR[e * E + f] * lam_a[f] -
+                                  w[e] * lam_a[f] * m1r[f] +
+                                  half * lam_b[e] * NS[e * E + f] * lam_b[f];
+              }
+              g_w[e] -= tam;
+              if (n > 0) gnu0[e] += -lam_a[e] * m1r[e] - lam_b[e] * m1s[e] +
+                         lam_a[e] * (tst + tam - g_rho_sum * gv[e]) + lam_b[e] * tbm;
+            }
+          }
+          for (int64_t i = 0; i < (need_term_grad ? n : 0); ++i) {
             const st* nui = nu.data() + i * E;
             st* gnui = acc.g_nu.data() + i * E;
             const st g_rho = gy * JU[i * k + E];
