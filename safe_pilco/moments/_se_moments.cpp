@@ -443,7 +443,7 @@ std::vector<at::Tensor> se_moments_backward(
     std::vector<st> nu(n * E), g_nu(n * E), g_il_l(D * E), g_lam(D * E), g_lsf_l(D),
         g_beta_l(D * n), gA(E * E), gB(E * E), work(E * E), g_w(E), g_T(E * E), g_p(E), lam_a(E),
         lam_b(E), p(E), w(E), av(E), bv(E), ta(E), tbv(E), gv(E), g_nut(E), g_t(E), g_a(E),
-        g_b(E), g_y(P), g_mu(D);
+        g_b(E), g_y(P), g_mu(D), mom1(E * E + 2 * E);
     for (int64_t l = l0; l < l1; ++l) {
       const int64_t lt = Lt == 1 ? 0 : l;
       const st* m = mean.data_ptr<st>() + l * E;
@@ -696,7 +696,42 @@ std::vector<at::Tensor> se_moments_backward(
         st g_log_sum = 0;
         std::vector<st> vsum(E, st(0));
         st* g_il_a = g_il_l.data() + a * E;
-        for (int64_t i = 0; i < n; ++i) {
+        if (!need_term_grad) {
+          // Moment form of the row loop below (as the pair pass): without the GP's own
+          // gradients only d/d(B^-1) and the sum of g_nu (into row 0) are needed, from
+          // sum_i beta_i q_i, sum_i beta_i q_i nu_i, W = sum_i g_log_i nu_i nu_i^T and
+          // sum_i g_log_i t_i.
+          std::fill(mom1.begin(), mom1.end(), st(0));
+          st* W = mom1.data();
+          st* sbn = W + E * E;
+          st* sgt = sbn + E;
+          st sbq = 0;
+          for (int64_t i = 0; i < n; ++i) {
+            const st* t = tq + i * E;
+            const st* nui = nu.data() + i * E;
+            const st bq = beta_l[a * n + i] * qa[i];
+            st g_bq = g_mu[a];
+            for (int64_t e = 0; e < E; ++e) g_bq += gv[e] * t[e];
+            const st g_log = g_bq * bq;
+            g_log_sum += g_log;
+            sbq += bq;
+            for (int64_t e = 0; e < E; ++e) {
+              sbn[e] += bq * nui[e];
+              sgt[e] += g_log * t[e];
+              const st r = g_log * nui[e];
+              for (int64_t f = 0; f < E; ++f) W[e * E + f] += r * nui[f];
+            }
+          }
+          for (int64_t e = 0; e < E; ++e) {
+            st bg = 0;  // (B^-1 gv)_e
+            for (int64_t f = 0; f < E; ++f) {
+              gA[e * E + f] = gv[e] * ila[f] * sbn[f] - half * ila[e] * W[e * E + f] * ila[f];
+              bg += Bi[e * E + f] * gv[f];
+            }
+            if (n > 0) g_nu[e] += ila[e] * (bg * sbq - sgt[e]);
+          }
+        }
+        for (int64_t i = 0; i < (need_term_grad ? n : 0); ++i) {
           const st* t = tq + i * E;
           const st* nui = nu.data() + i * E;
           st* gnui = g_nu.data() + i * E;
