@@ -199,3 +199,47 @@ def test_ab_builds_refuses_this_checkouts_own_build(fused_kernel):
     cmd = [sys.executable, str(REPO / "benchmarks" / "ab_builds.py"), "--other"]
     done = subprocess.run([*cmd, fused_kernel.__file__], capture_output=True, text=True)
     assert done.returncode == 2 and "is this checkout's own build" in done.stderr
+
+
+@pytest.fixture(scope="module")
+def precision():
+    return runpy.run_path(str(REPO / "benchmarks" / "precision.py"), run_name="precision")
+
+
+def test_precision_reference_sums_match_the_formula_in_float64(precision):
+    """The high-precision pair sums against the formula evaluated directly in float64 on small,
+    well-conditioned inputs (M applies to the first pair only)."""
+    import torch
+
+    gen = torch.Generator().manual_seed(3)
+    P, n, m, k = 2, 4, 3, 3
+    U = 0.3 * torch.randn(P, n, k, generator=gen, dtype=torch.float64)
+    V = 0.3 * torch.randn(P, m, k, generator=gen, dtype=torch.float64)
+    s = 0.3 * torch.randn(P, m, generator=gen, dtype=torch.float64)
+    ba = torch.randn(P, n, generator=gen, dtype=torch.float64)
+    bb = torch.randn(P, m, generator=gen, dtype=torch.float64)
+    M = torch.randn(1, n, m, generator=gen, dtype=torch.float64)
+    Q = torch.exp(U @ V.transpose(-1, -2) + s[:, None, :])
+    W = ba[:, :, None] * bb[:, None, :]
+    W[0] -= M[0]
+    want = (W * Q).sum((-1, -2)).tolist()
+    got = precision["reference_sums"](U, V, s, ba, bb, M, 30)
+    assert got == pytest.approx(want, rel=1e-13, abs=1e-15)
+
+
+def test_precision_check_on_a_well_conditioned_problem(tmp_path):
+    """A tiny run of the script: on the synthetic problem (cond(K + s2 I) ~ 1e2) every pair sum of
+    both implementations is accurate to rounding and the three paths' S_1 agree."""
+    out = tmp_path / "precision.json"
+    cmd = [sys.executable, str(REPO / "benchmarks" / "precision.py"), "--n", "12"]
+    cmd += ["--dps", "30", "--out", str(out)]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    result = json.loads(out.read_text())
+    pairs = result["pairs"]
+    assert [p["pair"] for p in pairs] == list(range(10))  # D = 4 outputs
+    assert max(p["torch_rel_err"] for p in pairs) < 1e-11
+    if result["meta"]["kernel_available"]:
+        assert max(p["cpp_rel_err"] for p in pairs) < 1e-11
+    assert max(result["step1_cov_rel_diff"].values()) < 1e-11
+    assert "step-1 covariance" in done.stdout
