@@ -130,9 +130,13 @@ def main() -> None:
 
     torch.set_num_threads(args.threads)
     if args.run is not None:
+        from safe_pilco.experiments import ConfigError
         from safe_pilco.loop import load_run, pilco_of
 
-        pilco = pilco_of(load_run(args.run))
+        try:
+            pilco = pilco_of(load_run(args.run))
+        except (ConfigError, ValueError) as exc:
+            parser.error(f"--run: {exc}")
         problem = f"run {args.run}"
     else:
         from bench_propagation import build_pilco

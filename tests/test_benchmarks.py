@@ -243,3 +243,7 @@ def test_precision_check_on_a_well_conditioned_problem(tmp_path):
         assert max(p["cpp_rel_err"] for p in pairs) < 1e-11
     assert max(result["step1_cov_rel_diff"].values()) < 1e-11
     assert "step-1 covariance" in done.stdout
+    bad = subprocess.run(
+        [*cmd[:2], "--run", str(tmp_path / "none")], capture_output=True, text=True
+    )
+    assert bad.returncode == 2 and "--run: " in bad.stderr and "not a run directory" in bad.stderr
