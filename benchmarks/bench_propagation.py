@@ -45,6 +45,7 @@ import resource
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 #: Measured on this kind of machine for the public TensorFlow/GPflow implementation (issue 2).
@@ -99,6 +100,24 @@ def build_pilco(
     )
 
 
+def select_path(path: str) -> Callable[[], None]:
+    """Switch the library to one implementation of the rollout: ``torch`` (no C++ at all),
+    ``kernel`` (only the ``(n, n)`` pass in C++, the default of sessions 1-2) or ``fused`` (the
+    whole rollout as one C++ operation with a hand-derived backward). Returns a function that
+    puts the previous switches back."""
+    import safe_pilco.moments.fused_step as fused_step
+    import safe_pilco.moments.se as se
+
+    saved = se.USE_FUSED, se.USE_FUSED_MOMENTS, fused_step.USE_FUSED_STEP
+    se.USE_FUSED = path in ("kernel", "fused")
+    se.USE_FUSED_MOMENTS = fused_step.USE_FUSED_STEP = path == "fused"
+
+    def restore() -> None:
+        se.USE_FUSED, se.USE_FUSED_MOMENTS, fused_step.USE_FUSED_STEP = saved
+
+    return restore
+
+
 def measure(
     n: int,
     repeats: int,
@@ -113,15 +132,10 @@ def measure(
 ) -> dict[str, float | int | str]:
     import torch
 
-    import safe_pilco.moments.fused_step as fused_step
-    import safe_pilco.moments.se as se
     from safe_pilco.moments.fused import fused_available, set_kernel_isa
 
     torch.set_num_threads(threads)
-    # torch: no C++ at all; kernel: only the (n, n) pass in C++ (the default of sessions 1-2);
-    # fused: the whole rollout as one C++ operation with a hand-derived backward.
-    se.USE_FUSED = path in ("kernel", "fused")
-    se.USE_FUSED_MOMENTS = fused_step.USE_FUSED_STEP = path == "fused"
+    select_path(path)
     isa_used = "-"
     if path != "torch":
         if not fused_available():

@@ -32,16 +32,15 @@ sys.path.insert(0, str(Path(__file__).parent))
 
 
 @contextlib.contextmanager
-def _paths(whole_step: bool, kernel: bool) -> Iterator[None]:
-    """The fused rollout on or off (``whole_step``), the C++ ``(n, n)`` pass on or off."""
-    from safe_pilco.moments import fused_step, se
+def _path(path: str) -> Iterator[None]:
+    """``bench_propagation.select_path(path)`` for the duration of the block."""
+    from bench_propagation import select_path
 
-    saved = fused_step.USE_FUSED_STEP, se.USE_FUSED
-    fused_step.USE_FUSED_STEP, se.USE_FUSED = whole_step, kernel
+    restore = select_path(path)
     try:
         yield
     finally:
-        fused_step.USE_FUSED_STEP, se.USE_FUSED = saved
+        restore()
 
 
 def first_step_covariances(pilco) -> dict[str, object]:
@@ -49,12 +48,8 @@ def first_step_covariances(pilco) -> dict[str, object]:
     import torch
 
     out = {}
-    for name, flags in {
-        "fused": (True, True),
-        "kernel": (False, True),
-        "torch": (False, False),
-    }.items():
-        with _paths(*flags), torch.no_grad():
+    for name in ("fused", "kernel", "torch"):
+        with _path(name), torch.no_grad():
             out[name] = pilco.propagate(1)[1][..., 1, :, :]
     return out
 
@@ -76,7 +71,7 @@ def capture_pair_inputs(pilco) -> tuple:
 
     se._exp_bilinear_forward_torch = capture
     try:
-        with _paths(False, False), torch.no_grad():
+        with _path("torch"), torch.no_grad():
             pilco.propagate(1)
     finally:
         se._exp_bilinear_forward_torch = original
