@@ -54,6 +54,8 @@
 #include <tuple>
 #include <vector>
 
+#include "_scratch.h"
+
 #if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__) && \
     !defined(SAFE_PILCO_NO_AVX512)
 // gcc compiles an AVX-512 copy of the row pass whatever the build's flags (#pragma GCC target);

@@ -149,9 +149,9 @@ scalar_t process_rows(const PairData<scalar_t>& d, const ColumnAcc<scalar_t>& ac
   alignas(64) scalar_t gblk[kRows][kChunk] = {};
   const int64_t kk = K > 0 ? K : k;
   const scalar_t* __restrict vt = d.vt;
-  std::vector<scalar_t> ju(kRows * std::max<int64_t>(kk, 1));
+  ScratchBuf<scalar_t> ju(kRows * std::max<int64_t>(kk, 1));
   // Symmetric pair: V of the block's rows, for the mirrored entries' part of dy/dU.
-  std::vector<scalar_t> vrow(d.sym && acc.jmt ? kRows * kk : 0);
+  ScratchBuf<scalar_t> vrow(d.sym && acc.jmt ? kRows * kk : 0);
   scalar_t y = 0;
   for (int64_t ib = r0; ib < r1; ib += kRows) {
     const int64_t nr = std::min<int64_t>(kRows, r1 - ib);
@@ -161,7 +161,7 @@ scalar_t process_rows(const PairData<scalar_t>& d, const ColumnAcc<scalar_t>& ac
     if (nr < kRows) {
       for (int64_t r = nr; r < kRows; ++r) std::fill(gblk[r], gblk[r] + kChunk, scalar_t(0));
     }
-    if (!vrow.empty()) {
+    if (vrow.size() > 0) {
       std::fill(vrow.begin(), vrow.end(), scalar_t(0));
       for (int64_t r = 0; r < nr; ++r)
         for (int64_t c = 0; c < kk; ++c) vrow[r * kk + c] = vt[c * m + ib + r];

@@ -31,6 +31,8 @@
 #include <utility>
 #include <vector>
 
+#include "_scratch.h"
+
 // From _fused.cpp.
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor>
 exp_bilinear_forward(const at::Tensor& U_in, const at::Tensor& V_in, const at::Tensor& s_in,
@@ -183,7 +185,7 @@ bool forward_entry(const Sizes& z, const Inputs<scalar_t>& in, int64_t l, int64_
   const scalar_t* lsf = in.lsf + lt * D;
   const scalar_t* beta = in.beta + lt * D * n;
   const scalar_t* xref = in.xref + lt * E;
-  std::vector<scalar_t> A(E * E), work(2 * E * E), nut(E), lam_a(E), lam_b(E), p(E), w(E), ta(E),
+  ScratchBuf<scalar_t> A(E * E), work(2 * E * E), nut(E), lam_a(E), lam_b(E), p(E), w(E), ta(E),
       b(E), tb_row(E);
 
   // Step 1: q_a, mean_f, Cov[x, f] = S factor.
@@ -197,7 +199,7 @@ bool forward_entry(const Sizes& z, const Inputs<scalar_t>& in, int64_t l, int64_
     if (std::isnan(logdet)) return false;
     const scalar_t c0 = lsf[a] - scalar_t(0.5) * logdet;
     scalar_t mu = 0;
-    std::vector<scalar_t> v(E, scalar_t(0));
+    ScratchBuf<scalar_t> v(E);
     for (int64_t i = 0; i < n; ++i) {
       for (int64_t e = 0; e < E; ++e) nut[e] = ila[e] * nu[i * E + e];
       scalar_t quad = 0;
@@ -440,10 +442,10 @@ std::vector<at::Tensor> se_moments_backward(
     constexpr int EC = decltype(ec)::value;
     const int64_t E = EC > 0 ? EC : E_in, k = E + 1;
     auto entries = [&](int64_t l0, int64_t l1) {
-    std::vector<st> nu(n * E), g_nu(n * E), g_il_l(D * E), g_lam(D * E), g_lsf_l(D),
-        g_beta_l(D * n), gA(E * E), gB(E * E), work(E * E), g_w(E), g_T(E * E), g_p(E), lam_a(E),
-        lam_b(E), p(E), w(E), av(E), bv(E), ta(E), tbv(E), gv(E), g_nut(E), g_t(E), g_a(E),
-        g_b(E), g_y(P), g_mu(D), mom1(E * E + 2 * E);
+    std::vector<st> nu(n * E), g_nu(n * E), g_beta_l(D * n);
+    ScratchBuf<st> g_il_l(D * E), g_lam(D * E), g_lsf_l(D), gA(E * E), gB(E * E), work(E * E),
+        g_w(E), g_T(E * E), g_p(E), lam_a(E), lam_b(E), p(E), w(E), av(E), bv(E), ta(E), tbv(E),
+        gv(E), g_nut(E), g_t(E), g_a(E), g_b(E), g_y(P), g_mu(D), mom1(E * E + 2 * E);
     for (int64_t l = l0; l < l1; ++l) {
       const int64_t lt = Lt == 1 ? 0 : l;
       const st* m = mean.data_ptr<st>() + l * E;
@@ -485,7 +487,7 @@ std::vector<at::Tensor> se_moments_backward(
         std::vector<st> g_nu, g_lam, g_lsf, gm, gS;
       };
       auto pair_pass = [&](int64_t p0, int64_t p1, PairAcc& acc) {
-        std::vector<st> gA(E * E), gB(E * E), work(E * E), g_w(E), g_T(E * E), g_p(E), lam_a(E),
+        ScratchBuf<st> gA(E * E), gB(E * E), work(E * E), g_w(E), g_T(E * E), g_p(E), lam_a(E),
             lam_b(E), p(E), w(E), av(E), bv(E), ta(E), tbv(E), gv(E), g_t(E), g_a(E), g_b(E),
             mom(3 * E * E + 3 * E);
         for (int64_t pp = p0; pp < p1; ++pp) {
@@ -694,7 +696,7 @@ std::vector<at::Tensor> se_moments_backward(
         for (int64_t e = 0; e < E; ++e) gv[e] = gfa[e * D + a] * ila[e];
         std::fill(gA.begin(), gA.end(), st(0));  // d/d(B^-1)
         st g_log_sum = 0;
-        std::vector<st> vsum(E, st(0));
+        ScratchBuf<st> vsum(E);
         st* g_il_a = g_il_l.data() + a * E;
         if (!need_term_grad) {
           // Moment form of the row loop below (as the pair pass): without the GP's own
@@ -834,7 +836,8 @@ void unit_sine(const st* mu, const st* C, int64_t K, st* ms, st* cs) {
 template <typename st>
 void unit_sine_backward(const st* mu, const st* C, int64_t K, const st* ms, const st* g_ms_in,
                         const st* g_cs, st* g_mu, st* g_C) {
-  std::vector<st> g_ms(g_ms_in, g_ms_in + K), g_var(K, st(0));
+  ScratchBuf<st> g_ms(K), g_var(K);
+  std::copy(g_ms_in, g_ms_in + K, g_ms.data());
   for (int64_t a = 0; a < K; ++a)
     for (int64_t b = 0; b < K; ++b) {
       g_ms[a] -= g_cs[a * K + b] * ms[b];
@@ -892,7 +895,7 @@ void squash_forward(int kind, const st* amp, const st* mu, const st* C, int64_t 
     return;
   }
   const int64_t K = kind == kSquashSin ? F : 2 * F;
-  std::vector<st> m2(K), C2(K * K), ms(K), cs(K * K), mix(K);
+  ScratchBuf<st> m2(K), C2(K * K), ms(K), cs(K * K), mix(K);
   sine_inputs<st>(kind, amp, mu, C, F, m2.data(), C2.data(), mix.data());
   unit_sine(m2.data(), C2.data(), K, ms.data(), cs.data());
   for (int64_t a = 0; a < F; ++a) mg[a] = 0;
@@ -921,7 +924,7 @@ void squash_backward(int kind, const st* amp, const st* mu, const st* C, int64_t
     return;
   }
   const int64_t K = kind == kSquashSin ? F : 2 * F;
-  std::vector<st> m2(K), C2(K * K), ms(K), cs(K * K), mix(K), g_ms(K), g_cs(K * K), g_m2(K, 0),
+  ScratchBuf<st> m2(K), C2(K * K), ms(K), cs(K * K), mix(K), g_ms(K), g_cs(K * K), g_m2(K, 0),
       g_C2(K * K, 0);
   sine_inputs<st>(kind, amp, mu, C, F, m2.data(), C2.data(), mix.data());
   unit_sine(m2.data(), C2.data(), K, ms.data(), cs.data());
@@ -1002,7 +1005,7 @@ template <typename st>
 void trig_forward(const st* m, const st* S, int64_t D, const std::vector<int64_t>& A, st* mp,
                   st* Sp, st* Cx) {
   const int64_t K = static_cast<int64_t>(A.size()), K2 = 2 * K, Dp = D + K2;
-  std::vector<st> mv(K2), Cv(K2 * K2), ms(K2), cs(K2 * K2);
+  ScratchBuf<st> mv(K2), Cv(K2 * K2), ms(K2), cs(K2 * K2);
   angle_sines(m, S, D, A, mv.data(), Cv.data());
   unit_sine(mv.data(), Cv.data(), K2, ms.data(), cs.data());  // ms = [E sin th, E cos th]
   for (int64_t d = 0; d < D; ++d) mp[d] = m[d];
@@ -1028,7 +1031,7 @@ void trig_backward(const st* m, const st* S, int64_t D, const std::vector<int64_
   for (int64_t r = 0; r < D; ++r)
     for (int64_t c = 0; c < D; ++c) gS[r * D + c] += gSp[r * Dp + c] + gCx[r * Dp + c];
   if (K == 0) return;
-  std::vector<st> mv(K2), Cv(K2 * K2), ms(K2), cs(K2 * K2), g_ms(K2), g_cs(K2 * K2),
+  ScratchBuf<st> mv(K2), Cv(K2 * K2), ms(K2), cs(K2 * K2), g_ms(K2), g_cs(K2 * K2),
       g_mv(K2, st(0)), g_Cv(K2 * K2, st(0));
   angle_sines(m, S, D, A, mv.data(), Cv.data());
   unit_sine(mv.data(), Cv.data(), K2, ms.data(), cs.data());
@@ -1183,7 +1186,7 @@ std::vector<at::Tensor> pilco_step_forward(
   at::Tensor bad = at::zeros({L}, opts.dtype(at::kChar));
   AT_DISPATCH_FLOATING_TYPES(mean.scalar_type(), "pilco_step_forward_b", [&] {
     using st = scalar_t;
-    std::vector<st> cxd(D * D), inv(D * D), work(2 * D * D);
+    ScratchBuf<st> cxd(D * D), inv(D * D), work(2 * D * D);
     for (int64_t l = 0; l < L; ++l) {
       const st* m = mean.data_ptr<st>() + l * D;
       const st* S = cov.data_ptr<st>() + l * D * D;
@@ -1249,7 +1252,7 @@ std::vector<at::Tensor> pilco_step_backward(
   at::Tensor g_cxz = at::empty({L, D, E}, opts);
   AT_DISPATCH_FLOATING_TYPES(mean.scalar_type(), "pilco_step_backward_a", [&] {
     using st = scalar_t;
-    std::vector<st> sym(D * D);
+    ScratchBuf<st> sym(D * D);
     for (int64_t l = 0; l < L; ++l) {
       const st* gS = g_Sn.data_ptr<st>() + l * D * D;
       const st* cz = cxz.data_ptr<st>() + l * D * E;
@@ -1292,7 +1295,7 @@ std::vector<at::Tensor> pilco_step_backward(
     const st* pa = squash == kSquashNone ? nullptr : amp.data_ptr<st>();
     const auto& pol = feat.pol;
     const auto& mod = feat.mod;
-    std::vector<st> g_um(F), g_uc(F * F), g_dg(F), g_Cu(Pn * F);
+    ScratchBuf<st> g_um(F), g_uc(F * F), g_dg(F), g_Cu(Pn * F);
     for (int64_t l = 0; l < L; ++l) {
       const st* gzm = gm[0].data_ptr<st>() + l * E;
       const st* gz = gm[1].data_ptr<st>() + l * E * E;

@@ -49,7 +49,7 @@ _SOURCE = Path(__file__).with_name("_fused.cpp")
 #: All sources of the extension (``_fused.cpp`` holds the Python bindings).
 _SOURCES = (_SOURCE, Path(__file__).with_name("_se_moments.cpp"))
 #: Headers the sources include (hashed into the build's name with them).
-_HEADERS = (Path(__file__).with_name("_fused_rows.h"),)
+_HEADERS = (Path(__file__).with_name("_fused_rows.h"), Path(__file__).with_name("_scratch.h"))
 #: Environment variable choosing the row pass's instruction set at load: ``auto`` (the default:
 #: AVX-512 where the CPU has it), ``default`` (the build's flags: AVX2 or baseline) or ``avx512``.
 ENV_ISA = "SAFE_PILCO_KERNEL_ISA"
