@@ -357,12 +357,12 @@ exp_bilinear_forward(const at::Tensor& U_in, const at::Tensor& V_in, const at::T
   const at::Tensor ba = ba_in.contiguous();
   const at::Tensor bb = bb_in.contiguous();
   const auto opts = U.options();
-  at::Tensor y = at::zeros({L, P}, opts);
-  at::Tensor jac_u = need_u ? at::empty({L, P, n, k}, opts) : at::Tensor();
-  at::Tensor jvt = need_v ? at::zeros({L, P, k, m}, opts) : at::Tensor();
-  at::Tensor col_sum = need_s ? at::zeros({L, P, m}, opts) : at::Tensor();
-  at::Tensor jac_ba = need_ba ? at::empty({L, P, n}, opts) : at::Tensor();
-  at::Tensor qtb = need_bb ? at::zeros({L, P, m}, opts) : at::Tensor();
+  at::Tensor y = pool_zeros({L, P}, opts);
+  at::Tensor jac_u = need_u ? pool_empty({L, P, n, k}, opts) : at::Tensor();
+  at::Tensor jvt = need_v ? pool_zeros({L, P, k, m}, opts) : at::Tensor();
+  at::Tensor col_sum = need_s ? pool_zeros({L, P, m}, opts) : at::Tensor();
+  at::Tensor jac_ba = need_ba ? pool_empty({L, P, n}, opts) : at::Tensor();
+  at::Tensor qtb = need_bb ? pool_zeros({L, P, m}, opts) : at::Tensor();
   if (L * P * n * m > 0) {
     AT_DISPATCH_FLOATING_TYPES(dtype, "exp_bilinear_forward", [&] {
       run_kernel<scalar_t>(U, Vt, s, ba, bb, M, pd, psym, y, jac_u, jvt, col_sum, jac_ba, qtb);
@@ -371,8 +371,8 @@ exp_bilinear_forward(const at::Tensor& U_in, const at::Tensor& V_in, const at::T
     if (need_u) jac_u.zero_();
     if (need_ba) jac_ba.zero_();
   }
-  at::Tensor jac_v = need_v ? jvt.transpose(-1, -2).contiguous() : at::empty({0}, opts);
-  auto or_empty = [&](const at::Tensor& t) { return t.defined() ? t : at::empty({0}, opts); };
+  at::Tensor jac_v = need_v ? jvt.transpose(-1, -2).contiguous() : pool_empty({0}, opts);
+  auto or_empty = [&](const at::Tensor& t) { return t.defined() ? t : pool_empty({0}, opts); };
   return {y, or_empty(jac_u), jac_v, or_empty(col_sum), or_empty(jac_ba), or_empty(qtb)};
 }
 

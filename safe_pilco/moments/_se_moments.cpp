@@ -313,16 +313,16 @@ std::vector<at::Tensor> se_moments_forward(const at::Tensor& mean, const at::Ten
   TORCH_CHECK(mean.is_contiguous() && mean.device().is_cpu(), "mean: contiguous CPU tensor");
   const auto opts = mean.options();
   const int64_t k = E + 1;
-  at::Tensor mean_f = at::empty({L, D}, opts), cov_f = at::empty({L, D, D}, opts);
-  at::Tensor factor = at::empty({L, E, D}, opts);
-  at::Tensor tb = at::empty({L, D, n, E}, opts), q = at::empty({L, D, n}, opts);
-  at::Tensor binv = at::empty({L, D, E, E}, opts), rinv = at::empty({L, P, E, E}, opts);
-  at::Tensor tmat = at::empty({L, P, E, E}, opts), logdet_r = at::empty({L, P}, opts);
-  at::Tensor U = at::empty({L, P, n, k}, opts), s = at::empty({L, P, n}, opts);
+  at::Tensor mean_f = pool_empty({L, D}, opts), cov_f = pool_empty({L, D, D}, opts);
+  at::Tensor factor = pool_empty({L, E, D}, opts);
+  at::Tensor tb = pool_empty({L, D, n, E}, opts), q = pool_empty({L, D, n}, opts);
+  at::Tensor binv = pool_empty({L, D, E, E}, opts), rinv = pool_empty({L, P, E, E}, opts);
+  at::Tensor tmat = pool_empty({L, P, E, E}, opts), logdet_r = pool_empty({L, P}, opts);
+  at::Tensor U = pool_empty({L, P, n, k}, opts), s = pool_empty({L, P, n}, opts);
   // V depends on the GP only: one copy when the GP is shared (expanded for the kernel).
-  at::Tensor V = at::empty({Lt, P, n, k}, opts);
-  at::Tensor BA = at::empty({Lt, P, n}, opts), BB = at::empty({Lt, P, n}, opts);
-  at::Tensor xref = at::empty({Lt, E}, opts);  // (Lt, E) the mean of X (a loop: a torch
+  at::Tensor V = pool_empty({Lt, P, n, k}, opts);
+  at::Tensor BA = pool_empty({Lt, P, n}, opts), BB = pool_empty({Lt, P, n}, opts);
+  at::Tensor xref = pool_empty({Lt, E}, opts);  // (Lt, E) the mean of X (a loop: a torch
   AT_DISPATCH_FLOATING_TYPES(dtype, "se_moments_xref", [&] {  // mean costs ~10 us per call)
     const scalar_t* px = X.data_ptr<scalar_t>();
     scalar_t* pr = xref.data_ptr<scalar_t>();
@@ -425,13 +425,13 @@ std::vector<at::Tensor> se_moments_backward(
   const auto opts = mean.options();
   const at::Tensor g_mean_f = g_mean_f_in.contiguous(), g_cov_f = g_cov_f_in.contiguous();
   const at::Tensor g_factor = g_factor_in.contiguous();
-  at::Tensor g_mean = at::zeros({L, E_in}, opts), g_cov = at::zeros({L, E_in, E_in}, opts);
+  at::Tensor g_mean = pool_zeros({L, E_in}, opts), g_cov = pool_zeros({L, E_in, E_in}, opts);
   at::Tensor g_X, g_il, g_lsf, g_beta;
   if (need_term_grad) {
-    g_X = at::zeros({Lt, n, E_in}, opts);
-    g_il = at::zeros({Lt, D, E_in}, opts);
-    g_lsf = at::zeros({Lt, D}, opts);
-    g_beta = at::zeros({Lt, D, n}, opts);
+    g_X = pool_zeros({Lt, n, E_in}, opts);
+    g_il = pool_zeros({Lt, D, E_in}, opts);
+    g_lsf = pool_zeros({Lt, D}, opts);
+    g_beta = pool_zeros({Lt, D, n}, opts);
   }
   std::vector<int64_t> ia, ib;
   pair_outputs(D, ia, ib);
@@ -796,7 +796,7 @@ std::vector<at::Tensor> se_moments_backward(
     else entries(0, L);
     });
   });
-  auto or_empty = [&](const at::Tensor& t) { return t.defined() ? t : at::empty({0}, opts); };
+  auto or_empty = [&](const at::Tensor& t) { return t.defined() ? t : pool_empty({0}, opts); };
   return {g_mean, g_cov, or_empty(g_X), or_empty(g_il), or_empty(g_lsf), or_empty(g_beta)};
 }
 
@@ -1108,9 +1108,9 @@ std::vector<at::Tensor> pilco_step_forward(
   const auto opts = mean.options();
   at::Tensor phi_mean = mean, phi_cov = cov, cx = cov;
   if (!feat.no_angles) {
-    phi_mean = at::empty({L, Dp}, opts);
-    phi_cov = at::empty({L, Dp, Dp}, opts);
-    cx = at::empty({L, D, Dp}, opts);
+    phi_mean = pool_empty({L, Dp}, opts);
+    phi_cov = pool_empty({L, Dp, Dp}, opts);
+    cx = pool_empty({L, D, Dp}, opts);
     AT_DISPATCH_FLOATING_TYPES(mean.scalar_type(), "pilco_step_forward_trig", [&] {
       for (int64_t l = 0; l < L; ++l)
         trig_forward<scalar_t>(mean.data_ptr<scalar_t>() + l * D,
@@ -1122,18 +1122,18 @@ std::vector<at::Tensor> pilco_step_forward(
   }
   at::Tensor pol_mean = phi_mean, pol_cov = phi_cov;
   if (!feat.pol_all) {
-    pol_mean = at::empty({L, Pn}, opts);
-    pol_cov = at::empty({L, Pn, Pn}, opts);
+    pol_mean = pool_empty({L, Pn}, opts);
+    pol_cov = pool_empty({L, Pn, Pn}, opts);
     AT_DISPATCH_FLOATING_TYPES(mean.scalar_type(), "pilco_step_forward_pol", [&] {
       gather_marginal<scalar_t>(phi_mean, phi_cov, feat.pol, pol_mean, pol_cov);
     });
   }
   auto ctrl = se_moments_forward(pol_mean, pol_cov, cX, cil, clsf, cbeta, at::Tensor(), need_grad,
                                  need_grad && need_ctrl_grad);
-  at::Tensor u_mean = at::empty({L, F}, opts), u_cov = at::empty({L, F, F}, opts);
-  at::Tensor dgain = at::empty({L, F}, opts), C_u = at::empty({L, Pn, F}, opts);
-  at::Tensor z_mean = at::empty({L, E}, opts), Z = at::empty({L, E, E}, opts);
-  at::Tensor cxz = at::empty({L, D, E}, opts);
+  at::Tensor u_mean = pool_empty({L, F}, opts), u_cov = pool_empty({L, F, F}, opts);
+  at::Tensor dgain = pool_empty({L, F}, opts), C_u = pool_empty({L, Pn, F}, opts);
+  at::Tensor z_mean = pool_empty({L, E}, opts), Z = pool_empty({L, E, E}, opts);
+  at::Tensor cxz = pool_empty({L, D, E}, opts);
   AT_DISPATCH_FLOATING_TYPES(mean.scalar_type(), "pilco_step_forward_a", [&] {
     using st = scalar_t;
     const st* pmt = ctrl[0].data_ptr<st>();
@@ -1182,8 +1182,8 @@ std::vector<at::Tensor> pilco_step_forward(
   });
   auto model = se_moments_forward(z_mean, Z, gX, gil, glsf, gbeta, inv_k, need_grad,
                                   need_grad && need_model_grad);
-  at::Tensor m_next = at::empty({L, D}, opts), S_next = at::empty({L, D, D}, opts);
-  at::Tensor bad = at::zeros({L}, opts.dtype(at::kChar));
+  at::Tensor m_next = pool_empty({L, D}, opts), S_next = pool_empty({L, D, D}, opts);
+  at::Tensor bad = pool_zeros({L}, opts.dtype(at::kChar));
   AT_DISPATCH_FLOATING_TYPES(mean.scalar_type(), "pilco_step_forward_b", [&] {
     using st = scalar_t;
     ScratchBuf<st> cxd(D * D), inv(D * D), work(2 * D * D);
@@ -1247,9 +1247,9 @@ std::vector<at::Tensor> pilco_step_backward(
   const at::Tensor g_mn = g_mn_in.contiguous(), g_Sn = g_Sn_in.contiguous();
   const auto opts = mean.options();
   // Step 5 and the output side of 4: gradients of mu_d, S_d, C_d and of Cov[x, z].
-  at::Tensor g_md = g_mn, g_Sd = at::empty({L, D, D}, opts), g_Cd = at::empty({L, E, D}, opts);
-  at::Tensor g_mean = g_mn.clone(), g_cov = at::empty({L, D, D}, opts);
-  at::Tensor g_cxz = at::empty({L, D, E}, opts);
+  at::Tensor g_md = g_mn, g_Sd = pool_empty({L, D, D}, opts), g_Cd = pool_empty({L, E, D}, opts);
+  at::Tensor g_mean = g_mn.clone(), g_cov = pool_empty({L, D, D}, opts);
+  at::Tensor g_cxz = pool_empty({L, D, E}, opts);
   AT_DISPATCH_FLOATING_TYPES(mean.scalar_type(), "pilco_step_backward_a", [&] {
     using st = scalar_t;
     ScratchBuf<st> sym(D * D);
@@ -1286,10 +1286,10 @@ std::vector<at::Tensor> pilco_step_backward(
                                 ms(2), ms(3), ms(4), ms(5), ms(6), ms(7), ms(8), ms(9), ms(10),
                                 g_md, g_Sd, g_Cd, need_model_grad);
   // Steps 3 and 2 backward: to the features' moments and the controller's outputs (mu~, S~, C~).
-  at::Tensor g_pm = at::zeros({L, Dp}, opts), g_pS = at::zeros({L, Dp, Dp}, opts);
-  at::Tensor g_pcx = at::zeros({L, D, Dp}, opts);
-  at::Tensor g_ut = at::zeros({L, F}, opts), g_Ut = at::zeros({L, F, F}, opts);
-  at::Tensor g_Ct = at::empty({L, Pn, F}, opts);
+  at::Tensor g_pm = pool_zeros({L, Dp}, opts), g_pS = pool_zeros({L, Dp, Dp}, opts);
+  at::Tensor g_pcx = pool_zeros({L, D, Dp}, opts);
+  at::Tensor g_ut = pool_zeros({L, F}, opts), g_Ut = pool_zeros({L, F, F}, opts);
+  at::Tensor g_Ct = pool_empty({L, Pn, F}, opts);
   AT_DISPATCH_FLOATING_TYPES(mean.scalar_type(), "pilco_step_backward_b", [&] {
     using st = scalar_t;
     const st* pa = squash == kSquashNone ? nullptr : amp.data_ptr<st>();
@@ -1402,6 +1402,10 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, std::shared_ptr<RolloutState>> pi
   state->pol = pol.empty() ? all : pol;
   state->mod = mod.empty() ? all : mod;
   const StepFeatures feat(D, state->angles, state->pol, state->mod);
+  // The steps' tensors come from this thread's pool: the previous rollout's, where its graph
+  // has been freed (see TensorPool).
+  thread_local TensorPool pool;
+  const ActivePool active(pool);
   std::vector<at::Tensor> means{mean}, covs{cov}, bads;
   at::Tensor m = mean, S = cov;
   for (int64_t t = 0; t < horizon; ++t) {
@@ -1439,6 +1443,8 @@ std::vector<at::Tensor> pilco_rollout_backward(
   const StepFeatures feat(state->means[0].size(1), state->angles, state->pol, state->mod);
   at::Tensor g_m = g_means.select(1, T).contiguous(), g_S = g_covs.select(1, T).contiguous();
   std::vector<at::Tensor> total(8);
+  thread_local TensorPool pool;  // the backward's own (its tensors live until the next backward)
+  const ActivePool active(pool);
   for (int64_t t = T - 1; t >= 0; --t) {
     auto g = pilco_step_backward(state->means[t], state->covs[t], cX, cil, clsf, cbeta, amp,
                                  squash, gX, gil, glsf, gbeta, feat, state->latent,

@@ -330,6 +330,40 @@ def test_rollout_backward_twice_with_a_retained_graph_gives_the_same_gradient():
         assert torch.equal(a, b)
 
 
+def test_interleaved_rollouts_keep_their_own_tensors():
+    """The fused rollout reuses the tensors of an earlier rollout once nothing references them
+    (``TensorPool`` in ``_scratch.h``). Rollouts whose graphs, retained graphs or gradients are
+    still held must keep theirs: each result here equals the same computation run alone."""
+    pilco_a, ctrl_a = _problem(seed=0)
+    pilco_b, ctrl_b = _problem(seed=1)
+    params_a, params_b = list(ctrl_a.parameters()), list(ctrl_b.parameters())
+
+    def alone(pilco, params):
+        J = pilco.expected_cost()
+        return J.detach().clone(), [g.clone() for g in torch.autograd.grad(J, params)]
+
+    want_a, want_b = alone(pilco_a, params_a), alone(pilco_b, params_b)
+    with _counting_rollouts() as calls:
+        J_a = pilco_a.expected_cost()  # A's graph stays alive throughout
+        J_b = pilco_b.expected_cost()
+        grads_b = torch.autograd.grad(J_b, params_b)
+        grads_a = torch.autograd.grad(J_a, params_a, retain_graph=True)
+        J_b2 = pilco_b.expected_cost()  # while A's retained graph and both gradients are held
+        grads_b2 = torch.autograd.grad(J_b2, params_b)
+        grads_a2 = torch.autograd.grad(J_a, params_a)
+    assert calls["n"] == 3
+    assert torch.equal(J_a.detach(), want_a[0])
+    assert torch.equal(J_b.detach(), want_b[0]) and torch.equal(J_b2.detach(), want_b[0])
+    for grads, want in (
+        (grads_a, want_a[1]),
+        (grads_a2, want_a[1]),
+        (grads_b, want_b[1]),
+        (grads_b2, want_b[1]),
+    ):
+        for g, w in zip(grads, want, strict=True):
+            assert torch.equal(g, w)
+
+
 def test_rollout_float32_close_to_float64():
     pilco, ctrl = _problem(n=30)
     want = pilco.expected_cost().detach()
