@@ -202,9 +202,11 @@ void run_kernel(const at::Tensor& U, const at::Tensor& Vt, const at::Tensor& s,
   const RowFn<scalar_t> row_fn = use_avx512() ? avx512_row_fn<scalar_t>(k)
                                                : rows_default::select_row_fn<scalar_t>(k);
 
-  // One contiguous range of rows per thread (at least ~32k entries of Q each, so that a small
-  // problem does not pay for waking threads); at most two cut pairs (first, last) per range.
-  const int64_t min_rows = std::max<int64_t>(8, 32768 / std::max<int64_t>(m, 1));
+  // One contiguous range of rows per thread (at least ~8k entries of Q each, so that a tiny
+  // problem does not pay for waking threads; 32k before, which left n <= 50 rollouts on one
+  // thread: 8k was 6-13% faster at n = 40-200, equal at 300-1000); at most two cut pairs
+  // (first, last) per range.
+  const int64_t min_rows = std::max<int64_t>(8, 8192 / std::max<int64_t>(m, 1));
   const int64_t ranges = std::max<int64_t>(
       1, std::min<int64_t>(at::get_num_threads(), (rows + min_rows - 1) / min_rows));
   std::vector<scalar_t> part_cols(ranges * 2 * col_width, scalar_t(0));

@@ -356,7 +356,7 @@ std::vector<at::Tensor> se_moments_forward(const at::Tensor& mean, const at::Ten
     }
     dispatch_dim(E, [&](auto ec) {
     constexpr int EC = decltype(ec)::value;
-    const int64_t grain = std::max<int64_t>(1, 2048 / std::max<int64_t>(n, 1));
+    const int64_t grain = std::max<int64_t>(1, 512 / std::max<int64_t>(n, 1));  // ~512 rows
     at::parallel_for(0, L * tasks, grain, [&](int64_t t0, int64_t t1) {
     std::vector<scalar_t> bscratch(2 * P * n);
     for (int64_t lt_task = t0; lt_task < t1; ++lt_task) {
@@ -672,7 +672,7 @@ std::vector<at::Tensor> se_moments_backward(
         for (int64_t i = 0; i < E * E; ++i) gS[i] += acc.gS[i];
       };
       if (!need_term_grad && P > 1 && !at::in_parallel_region() && at::get_num_threads() > 1 &&
-          n * P >= 2048) {
+          n * P >= 512) {
         const int64_t chunks = std::min<int64_t>(P, at::get_num_threads());
         std::vector<PairAcc> accs;
         for (int64_t c = 0; c < chunks; ++c) accs.push_back(new_acc());
