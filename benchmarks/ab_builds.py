@@ -10,7 +10,11 @@ the same machine. It prints the medians and the largest difference of the predic
 (rounding-level for builds of equivalent code) and writes JSON.
 
     python benchmarks/ab_builds.py --other DIR_OR_SO [--sizes 100 300 1000] [--repeats 11]
-        [--features none] [--state-dim 4] [--basis 50] [--horizon 40] [--threads 2] [--out FILE]
+        [--features none] [--state-dim 4] [--basis 50] [--horizon 40] [--restarts 1]
+        [--threads 2] [--out FILE]
+
+``--restarts R`` times a batch of R controllers (``Controller.batched``, as the batched policy
+search propagates them) instead of one.
 
 Builds from before the fused rollout read state features (be2dd06 and older) take the plain
 state only (``--features none``).
@@ -61,11 +65,15 @@ def compare(
     turn, ``repeats`` times each) and the largest difference of their predicted covariances."""
     import safe_pilco.moments.fused_step as fused_step
 
+    mean0, cov0 = pilco.initial_mean, pilco.initial_cov
+    R = pilco.controller.batch_size
+    if R is not None:  # a batch of controllers, each from the initial distribution (propagate's)
+        mean0, cov0 = mean0.expand(R, *mean0.shape), cov0.expand(R, *cov0.shape)
     controller_moments = pilco.controller.moment_matcher()
-    terms, amplitude, kind = controller_moments.se_step_spec(pilco.initial_mean)
+    terms, amplitude, kind = controller_moments.se_step_spec(mean0)
     flat = fused_step._flatten(
-        pilco.initial_mean,
-        pilco.initial_cov,
+        mean0,
+        cov0,
         terms,
         amplitude,
         kind,
@@ -132,6 +140,7 @@ def main() -> None:
     parser.add_argument("--state-dim", type=int, default=4)
     parser.add_argument("--basis", type=int, default=50)
     parser.add_argument("--horizon", type=int, default=40)
+    parser.add_argument("--restarts", type=int, default=1, help="a batch of R controllers")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument(
         "--out", type=Path, default=Path(__file__).parent / "results" / "ab_builds.json"
@@ -139,6 +148,8 @@ def main() -> None:
     args = parser.parse_args()
     if args.repeats < 1:
         parser.error(f"--repeats: expected a positive count, got {args.repeats}")
+    if args.restarts < 1:
+        parser.error(f"--restarts: expected a positive count, got {args.restarts}")
     import torch
 
     from safe_pilco.moments import fused
@@ -162,6 +173,10 @@ def main() -> None:
           f"{'max|dcov|':>10}")  # fmt: skip
     for n in args.sizes:
         pilco = build_pilco(n, args.horizon, "exact", args.features, args.state_dim, args.basis)
+        if args.restarts > 1:
+            pilco.controller = pilco.controller.batched(
+                args.restarts, torch.Generator().manual_seed(1)
+            )
         row = {"n": n, **compare(builds, pilco, args.repeats)}
         rows.append(row)
         t, o = row["this"], row["other"]
@@ -178,6 +193,7 @@ def main() -> None:
         "features": args.features,
         "state_dim": args.state_dim,
         "basis": args.basis,
+        "restarts": args.restarts,
         "repeats": args.repeats,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)

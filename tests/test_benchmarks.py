@@ -185,10 +185,16 @@ def test_ab_builds_finds_the_one_extension_file(ab_builds, tmp_path):
         find(tmp_path / "a")
 
 
-def test_ab_builds_times_both_builds_alternately(ab_builds, fused_kernel):
-    """The same build on both sides: both timed, and their covariances identical."""
+@pytest.mark.parametrize("restarts", [1, 3])
+def test_ab_builds_times_both_builds_alternately(ab_builds, fused_kernel, restarts):
+    """The same build on both sides (one controller, or a batch of them as ``--restarts``
+    makes): both timed, and their covariances identical."""
+    import torch
+
     bench = runpy.run_path(str(REPO / "benchmarks" / "bench_propagation.py"), run_name="bench")
     pilco = bench["build_pilco"](12, 3, "exact", "angle", 4, 6)
+    if restarts > 1:
+        pilco.controller = pilco.controller.batched(restarts, torch.Generator().manual_seed(1))
     row = ab_builds["compare"]({"this": fused_kernel, "other": fused_kernel}, pilco, 2)
     for name in ("this", "other"):
         assert row[name]["forward_ms"] > 0 and row[name]["backward_ms"] > 0

@@ -241,14 +241,17 @@ void run_kernel(const at::Tensor& U, const at::Tensor& Vt, const at::Tensor& s,
     bound[t] = std::max(bound[t - 1], pr * n + lo);
   }
 
+  // V, beta_a and beta_b may be shared by the batch (leading dim 1: one GP for all entries).
+  const int64_t v_lead = Vt.size(0) == 1 ? 0 : 1, ba_lead = beta_a.size(0) == 1 ? 0 : 1;
+  const int64_t bb_lead = beta_b.size(0) == 1 ? 0 : 1;
   auto pair_data = [&](int64_t pr) {
     const int64_t l = pr / P, p = pr % P;
     PairData<scalar_t> d;
     d.u = pu + pr * n * k;
-    d.vt = pvt + pr * k * m;
+    d.vt = pvt + (v_lead * l * P + p) * k * m;
     d.s = ps + pr * m;
-    d.ba = pba + pr * n;
-    d.bb = pbb + pr * m;
+    d.ba = pba + (ba_lead * l * P + p) * n;
+    d.bb = pbb + (bb_lead * l * P + p) * m;
     d.M = nullptr;
     if (p < pd) d.M = pM + l * m_stride_l + p * m_stride_p;
     d.jac_u = need_u ? pju + pr * n * k : nullptr;
@@ -314,25 +317,29 @@ void run_kernel(const at::Tensor& U, const at::Tensor& Vt, const at::Tensor& s,
 
 }  // namespace
 
+// exp_bilinear_forward with V given transposed, Vt: (Lv, P, k, m), and beta_a: (La, P, n),
+// beta_b: (Lb, P, m), whose leading dims are L or 1 (shared by the batch: no copies per entry).
+// Outputs as exp_bilinear_forward's, all (L, ...).
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor>
-exp_bilinear_forward(const at::Tensor& U_in, const at::Tensor& V_in, const at::Tensor& s_in,
-                     const at::Tensor& ba_in, const at::Tensor& bb_in, const at::Tensor& M_in,
-                     bool need_u, bool need_v, bool need_ba, bool need_bb, bool need_s,
-                     int64_t sym_pairs) {
+exp_bilinear_forward_vt(const at::Tensor& U_in, const at::Tensor& Vt_in, const at::Tensor& s_in,
+                        const at::Tensor& ba_in, const at::Tensor& bb_in, const at::Tensor& M_in,
+                        bool need_u, bool need_v, bool need_ba, bool need_bb, bool need_s,
+                        int64_t sym_pairs) {
   TORCH_CHECK(U_in.dim() == 4, "U must be (L, P, n, k)");
   const int64_t L = U_in.size(0), P = U_in.size(1), n = U_in.size(2), k = U_in.size(3);
-  TORCH_CHECK(V_in.dim() == 4 && V_in.size(0) == L && V_in.size(1) == P && V_in.size(3) == k,
-              "V must be (L, P, m, k)");
-  const int64_t m = V_in.size(2);
+  auto lead_ok = [&](const at::Tensor& t) { return t.size(0) == L || t.size(0) == 1; };
+  TORCH_CHECK(Vt_in.dim() == 4 && lead_ok(Vt_in) && Vt_in.size(1) == P && Vt_in.size(2) == k,
+              "Vt must be (L or 1, P, k, m)");
+  const int64_t m = Vt_in.size(3);
   TORCH_CHECK(s_in.dim() == 3 && s_in.size(0) == L && s_in.size(1) == P && s_in.size(2) == m,
               "s must be (L, P, m)");
-  TORCH_CHECK(ba_in.dim() == 3 && ba_in.size(0) == L && ba_in.size(1) == P && ba_in.size(2) == n,
-              "beta_a must be (L, P, n)");
-  TORCH_CHECK(bb_in.dim() == 3 && bb_in.size(0) == L && bb_in.size(1) == P && bb_in.size(2) == m,
-              "beta_b must be (L, P, m)");
+  TORCH_CHECK(ba_in.dim() == 3 && lead_ok(ba_in) && ba_in.size(1) == P && ba_in.size(2) == n,
+              "beta_a must be (L or 1, P, n)");
+  TORCH_CHECK(bb_in.dim() == 3 && lead_ok(bb_in) && bb_in.size(1) == P && bb_in.size(2) == m,
+              "beta_b must be (L or 1, P, m)");
   const auto dtype = U_in.scalar_type();
   TORCH_CHECK(dtype == at::kDouble || dtype == at::kFloat, "float64 or float32 only");
-  for (const at::Tensor* t : {&V_in, &s_in, &ba_in, &bb_in}) {
+  for (const at::Tensor* t : {&Vt_in, &s_in, &ba_in, &bb_in}) {
     TORCH_CHECK(t->scalar_type() == dtype, "all inputs must have the same dtype");
     TORCH_CHECK(t->device().is_cpu(), "CPU tensors only");
   }
@@ -341,9 +348,9 @@ exp_bilinear_forward(const at::Tensor& U_in, const at::Tensor& V_in, const at::T
   at::Tensor M;
   if (M_in.defined() && M_in.numel() > 0) {
     TORCH_CHECK(M_in.scalar_type() == dtype && M_in.device().is_cpu(), "M: dtype/device");
-    const bool lead_ok = M_in.dim() == 3 ||
-                         (M_in.dim() == 4 && (M_in.size(0) == L || M_in.size(0) == 1));
-    TORCH_CHECK(lead_ok && M_in.size(-2) == n && M_in.size(-1) == m && M_in.size(-3) <= P,
+    const bool m_lead_ok = M_in.dim() == 3 ||
+                           (M_in.dim() == 4 && (M_in.size(0) == L || M_in.size(0) == 1));
+    TORCH_CHECK(m_lead_ok && M_in.size(-2) == n && M_in.size(-1) == m && M_in.size(-3) <= P,
                 "M must be (Pd, n, m) or (L or 1, Pd, n, m) with Pd <= P");
     pd = M_in.size(-3);
     M = M_in;
@@ -354,7 +361,7 @@ exp_bilinear_forward(const at::Tensor& U_in, const at::Tensor& V_in, const at::T
               "sym_pairs > 0 needs m == n and only y, jac_u and col_sum");
   const int64_t psym = sym_pairs;
   const at::Tensor U = U_in.contiguous();
-  const at::Tensor Vt = V_in.transpose(-1, -2).contiguous();  // (L, P, k, m)
+  const at::Tensor Vt = Vt_in.contiguous();
   const at::Tensor s = s_in.contiguous();
   const at::Tensor ba = ba_in.contiguous();
   const at::Tensor bb = bb_in.contiguous();
@@ -376,6 +383,22 @@ exp_bilinear_forward(const at::Tensor& U_in, const at::Tensor& V_in, const at::T
   at::Tensor jac_v = need_v ? jvt.transpose(-1, -2).contiguous() : pool_empty({0}, opts);
   auto or_empty = [&](const at::Tensor& t) { return t.defined() ? t : pool_empty({0}, opts); };
   return {y, or_empty(jac_u), jac_v, or_empty(col_sum), or_empty(jac_ba), or_empty(qtb)};
+}
+
+// The bound operation: V (L, P, m, k), beta_a (L, P, n), beta_b (L, P, m).
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor>
+exp_bilinear_forward(const at::Tensor& U_in, const at::Tensor& V_in, const at::Tensor& s_in,
+                     const at::Tensor& ba_in, const at::Tensor& bb_in, const at::Tensor& M_in,
+                     bool need_u, bool need_v, bool need_ba, bool need_bb, bool need_s,
+                     int64_t sym_pairs) {
+  TORCH_CHECK(U_in.dim() == 4, "U must be (L, P, n, k)");
+  const int64_t L = U_in.size(0), P = U_in.size(1), k = U_in.size(3);
+  TORCH_CHECK(V_in.dim() == 4 && V_in.size(0) == L && V_in.size(1) == P && V_in.size(3) == k,
+              "V must be (L, P, m, k)");
+  TORCH_CHECK(ba_in.dim() == 3 && ba_in.size(0) == L, "beta_a must be (L, P, n)");
+  TORCH_CHECK(bb_in.dim() == 3 && bb_in.size(0) == L, "beta_b must be (L, P, m)");
+  return exp_bilinear_forward_vt(U_in, V_in.transpose(-1, -2), s_in, ba_in, bb_in, M_in, need_u,
+                                 need_v, need_ba, need_bb, need_s, sym_pairs);
 }
 
 // The row pass in use: "avx512" or the build's ("avx2" or "baseline").

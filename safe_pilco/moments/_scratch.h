@@ -4,8 +4,8 @@
 // allocation per use. A rollout step ran ~450 small std::vector allocations (11 per forward task,
 // ~50 per backward entry): at n <= 100 malloc and free were a quarter of the rollout's time.
 //
-// TensorPool: the ~55 small tensors a rollout step creates (forward, and as many in the
-// backward), reused by the next rollout of the same shapes instead of allocated again.
+// TensorPool: the ~55 tensors a rollout step creates (forward, and as many in the backward),
+// reused by the next rollout of the same shapes instead of allocated again.
 #ifndef SAFE_PILCO_SCRATCH_H
 #define SAFE_PILCO_SCRATCH_H
 
@@ -45,18 +45,14 @@ class ScratchBuf {
 // Tensors handed out in a fixed order (the order of a rollout's allocations), each kept in its
 // slot after use. A slot's tensor is handed out again only when it has the requested sizes and
 // dtype and nothing else references it or its storage (no saved graph, gradient or view of it):
-// a tensor still in use is never overwritten, it is replaced in its slot by a new one. Only
-// tensors of at most kMaxBytes are kept, which bounds what a pool holds between rollouts to
-// small tensors (large ones cost little to allocate relative to the work on them).
+// a tensor still in use is never overwritten, it is replaced in its slot by a new one. The slots
+// hold at most kBudgetBytes in all (further tensors are allocated as usual and not kept), which
+// bounds what a pool holds between rollouts.
 class TensorPool {
  public:
-  static constexpr int64_t kMaxBytes = 64 * 1024;
+  static constexpr int64_t kBudgetBytes = int64_t(64) << 20;
 
   void rewind() { cursor_ = 0; }
-  void clear() {
-    slots_.clear();
-    cursor_ = 0;
-  }
   at::Tensor empty(at::IntArrayRef sizes, const at::TensorOptions& opts) {
     const size_t i = cursor_++;
     if (i < slots_.size()) {
@@ -66,15 +62,22 @@ class TensorPool {
         return t;
     }
     at::Tensor t = at::empty(sizes, opts);
-    at::Tensor keep = static_cast<int64_t>(t.nbytes()) <= kMaxBytes ? t : at::Tensor();
-    if (i < slots_.size()) slots_[i] = std::move(keep);
-    else slots_.push_back(std::move(keep));
+    if (i == slots_.size()) slots_.emplace_back();
+    at::Tensor& slot = slots_[i];
+    if (slot.defined()) held_bytes_ -= static_cast<int64_t>(slot.nbytes());
+    slot = at::Tensor();
+    const int64_t bytes = static_cast<int64_t>(t.nbytes());
+    if (held_bytes_ + bytes <= kBudgetBytes) {
+      slot = t;
+      held_bytes_ += bytes;
+    }
     return t;
   }
 
  private:
   std::vector<at::Tensor> slots_;
   size_t cursor_ = 0;
+  int64_t held_bytes_ = 0;
 };
 
 // The pool the calling thread allocates from (nullptr: plain at::empty), set by ActivePool for

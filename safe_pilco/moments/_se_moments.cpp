@@ -33,12 +33,13 @@
 
 #include "_scratch.h"
 
-// From _fused.cpp.
+// From _fused.cpp: the (n, n) pass with V transposed, Vt (L or 1, P, k, m), and beta_a, beta_b
+// (L or 1, P, .).
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor>
-exp_bilinear_forward(const at::Tensor& U_in, const at::Tensor& V_in, const at::Tensor& s_in,
-                     const at::Tensor& ba_in, const at::Tensor& bb_in, const at::Tensor& M_in,
-                     bool need_u, bool need_v, bool need_ba, bool need_bb, bool need_s,
-                     int64_t sym_pairs);
+exp_bilinear_forward_vt(const at::Tensor& U_in, const at::Tensor& Vt_in, const at::Tensor& s_in,
+                        const at::Tensor& ba_in, const at::Tensor& bb_in, const at::Tensor& M_in,
+                        bool need_u, bool need_v, bool need_ba, bool need_bb, bool need_s,
+                        int64_t sym_pairs);
 
 namespace {
 
@@ -269,8 +270,8 @@ bool forward_entry(const Sizes& z, const Inputs<scalar_t>& in, int64_t l, int64_
       Up[i * k + E] = rho;
       sp[i] = sig;
       if (need_v_const) {
-        for (int64_t e = 0; e < E; ++e) Vp[i * k + e] = lam_b[e] * (X[i * E + e] - xref[e]);
-        Vp[i * k + E] = 1;
+        for (int64_t e = 0; e < E; ++e) Vp[e * n + i] = lam_b[e] * (X[i * E + e] - xref[e]);
+        Vp[E * n + i] = 1;
       }
       BA[pp * n + i] = beta[a * n + i];
       BB[pp * n + i] = beta[bo * n + i];
@@ -319,8 +320,9 @@ std::vector<at::Tensor> se_moments_forward(const at::Tensor& mean, const at::Ten
   at::Tensor binv = pool_empty({L, D, E, E}, opts), rinv = pool_empty({L, P, E, E}, opts);
   at::Tensor tmat = pool_empty({L, P, E, E}, opts), logdet_r = pool_empty({L, P}, opts);
   at::Tensor U = pool_empty({L, P, n, k}, opts), s = pool_empty({L, P, n}, opts);
-  // V depends on the GP only: one copy when the GP is shared (expanded for the kernel).
-  at::Tensor V = pool_empty({Lt, P, n, k}, opts);
+  // V (transposed, as the kernel reads it), BA, BB depend on the GP only: one copy when the GP
+  // is shared, read by the kernel for every entry.
+  at::Tensor V = pool_empty({Lt, P, k, n}, opts);  // transposed: the kernel's layout
   at::Tensor BA = pool_empty({Lt, P, n}, opts), BB = pool_empty({Lt, P, n}, opts);
   at::Tensor xref = pool_empty({Lt, E}, opts);  // (Lt, E) the mean of X (a loop: a torch
   AT_DISPATCH_FLOATING_TYPES(dtype, "se_moments_xref", [&] {  // mean costs ~10 us per call)
@@ -380,13 +382,12 @@ std::vector<at::Tensor> se_moments_forward(const at::Tensor& mean, const at::Ten
   const bool ok = std::all_of(ok_task.begin(), ok_task.end(), [](char c) { return c != 0; });
   TORCH_CHECK(ok, "se_moments_forward: cholesky failed (the input covariance is not positive "
                   "semi-definite or not finite)");
-  const at::Tensor Ve = V.expand({L, P, n, k}), BAe = BA.expand({L, P, n});
-  const at::Tensor BBe = BB.expand({L, P, n});
   const bool need_v = need_grad && need_term_grad;
   // The diagonal pairs (a = b, the first D) have symmetric (n, n) terms; the kernel sweeps half
   // of each unless the GP's own gradients need its dy/dV, dy/dbeta.
-  auto kernel = exp_bilinear_forward(U, Ve, s, BAe, BBe, latent ? inv_k : at::Tensor(), need_grad,
-                                     need_v, need_v, need_v, need_grad, need_v ? 0 : D);
+  auto kernel = exp_bilinear_forward_vt(U, V, s, BA, BB, latent ? inv_k : at::Tensor(),
+                                        need_grad, need_v, need_v, need_v, need_grad,
+                                        need_v ? 0 : D);
   at::Tensor y = std::get<0>(kernel);  // (L, P)
   AT_DISPATCH_FLOATING_TYPES(dtype, "se_moments_cov", [&] {
     const scalar_t* py = y.data_ptr<scalar_t>();
