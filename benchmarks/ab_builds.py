@@ -65,10 +65,7 @@ def compare(
     turn, ``repeats`` times each) and the largest difference of their predicted covariances."""
     import safe_pilco.moments.fused_step as fused_step
 
-    mean0, cov0 = pilco.initial_mean, pilco.initial_cov
-    R = pilco.controller.batch_size
-    if R is not None:  # a batch of controllers, each from the initial distribution (propagate's)
-        mean0, cov0 = mean0.expand(R, *mean0.shape), cov0.expand(R, *cov0.shape)
+    mean0, cov0 = pilco.propagated_initial_state()
     controller_moments = pilco.controller.moment_matcher()
     terms, amplitude, kind = controller_moments.se_step_spec(mean0)
     flat = fused_step._flatten(

@@ -257,6 +257,16 @@ class PILCO:
         self.initial_mean, self.initial_cov = mean[..., 0].clone(), cov.clone()
 
     # ---------------------------------------------------------------------------- prediction
+    def propagated_initial_state(self) -> tuple[Tensor, Tensor]:
+        """The initial distributions as :meth:`propagate` starts from them: ``(..., D)``,
+        ``(..., D, D)``, and with a batch of ``R`` controllers every one from every initial
+        distribution, ``(R, ..., D)`` and ``(R, ..., D, D)`` (expanded views)."""
+        mean, cov = self.initial_mean, self.initial_cov
+        R = self.controller.batch_size
+        if R is not None:
+            mean, cov = mean.expand(R, *mean.shape), cov.expand(R, *cov.shape)
+        return mean, cov
+
     def propagate(self, horizon: int | None = None) -> tuple[Tensor, Tensor]:
         """Moment-matched state distributions over the horizon.
 
@@ -277,11 +287,7 @@ class PILCO:
         except torch.linalg.LinAlgError as exc:
             raise NumericalError(f"PILCO.propagate: the controller failed: {exc}") from exc
         model_terms = self.model.posterior_terms()
-        mean, cov = self.initial_mean, self.initial_cov
-        R = self.controller.batch_size
-        if R is not None:  # a batch of controllers: every one from every initial distribution
-            mean = mean.expand(R, *mean.shape)
-            cov = cov.expand(R, *cov.shape)
+        mean, cov = self.propagated_initial_state()
         fast = self._fused_rollout(mean, cov, controller_moments, model_terms, steps)
         if fast is not None:
             return fast
