@@ -6,7 +6,10 @@ exact GP with n transitions). Two measurements per restart count R:
 * ``eval``: one objective + gradient for R restarts, as R sequential ``expected_cost()`` +
   backward calls on single controllers against one call on a batch of R controllers;
 * ``search``: ``PILCO.optimize_policy(maxiter, restarts=R)`` sequentially and batched (the same
-  starting points), with the wall time, the objective evaluations and the best expected cost.
+  starting points; the batched search runs each restart's own L-BFGS in lockstep, so both do
+  the same evaluations and reach the same costs up to rounding), with the wall time, the
+  restart-evaluations, the best expected cost and the largest relative gap between the two
+  modes' final restart costs.
 
 Throughput is restart-evaluations per second.
 
@@ -94,6 +97,7 @@ def time_search(pilco, restarts: int, maxiter: int, batched: bool) -> dict[str, 
     return {
         "seconds": seconds,
         "evaluations": result.evaluations,
+        "propagations": result.propagations,
         "best_cost": result.expected_cost,
         "restart_costs": result.restart_costs,
     }
@@ -118,6 +122,9 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     pilco = build(args.n, args.horizon)
     pilco.model.posterior_terms()
+    # The first optimiser a process builds imports torch._dynamo (1-4 s here): pay it before
+    # timing, or it lands on whichever mode runs first.
+    torch.optim.LBFGS([torch.zeros(1, requires_grad=True)])
     rows = []
     print(
         f"policy restarts, n={args.n}, D=4, F=1, RBF 50, T={args.horizon}, float64, "
@@ -129,13 +136,18 @@ def main() -> None:
         print(f"{R:>3} {'eval':>8} {seq:>13.3f} {bat:>10.3f} {seq / bat:>15.2f}x")
         s_seq = time_search(pilco, R, args.maxiter, batched=False)
         s_bat = time_search(pilco, R, args.maxiter, batched=True)
-        # evaluations per second, counting one evaluation of the batch as R restart-evaluations
+        # restart-evaluations per second (each restart's own evaluations, line search included)
         thr_seq = s_seq["evaluations"] / s_seq["seconds"]
-        thr_bat = R * s_bat["evaluations"] / s_bat["seconds"]
+        thr_bat = s_bat["evaluations"] / s_bat["seconds"]
+        cost_gap = max(
+            abs(a - b) / abs(a)
+            for a, b in zip(s_seq["restart_costs"], s_bat["restart_costs"], strict=True)
+        )
         print(
             f"{R:>3} {'search':>8} {s_seq['seconds']:>13.2f} {s_bat['seconds']:>10.2f} "
-            f"{thr_bat / thr_seq:>15.2f}x   best cost sequential {s_seq['best_cost']:.4f}, "
-            f"batched {s_bat['best_cost']:.4f}"
+            f"{thr_bat / thr_seq:>15.2f}x   evaluations {s_seq['evaluations']} / "
+            f"{s_bat['evaluations']}, best cost {s_seq['best_cost']:.4f} / "
+            f"{s_bat['best_cost']:.4f}, restart costs differ by <= {cost_gap:.1e} relative"
         )
         rows.append(
             {
@@ -146,6 +158,7 @@ def main() -> None:
                 "search_sequential": s_seq,
                 "search_batched": s_bat,
                 "search_throughput_gain": thr_bat / thr_seq,
+                "search_restart_cost_max_rel_gap": cost_gap,
             }
         )
     meta = {

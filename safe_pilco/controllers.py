@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import abc
 import copy
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import torch
 from torch import Tensor, nn
@@ -96,6 +96,23 @@ class Controller(nn.Module, abc.ABC):
             k: (v[index] if k in names else v).detach().clone()
             for k, v in self.state_dict().items()
         }
+
+    def subset(self, indices: Sequence[int]) -> Controller:
+        """A batch of the restarts ``indices`` of a batched controller (copies of their
+        parameters, in that order)."""
+        if self.batch_size is None:
+            raise ValueError("subset: the controller is not a batch (see batched())")
+        rows = [int(i) for i in indices]
+        if not rows or any(not 0 <= i < self.batch_size for i in rows):
+            raise ValueError(
+                f"indices: expected a non-empty list of restarts in [0, {self.batch_size}), "
+                f"got {rows}"
+            )
+        out = copy.deepcopy(self)
+        for name, param in self.named_parameters():
+            setattr(out, name, nn.Parameter(param.detach()[rows].clone(), param.requires_grad))
+        out.batch_size = len(rows)
+        return out
 
     def _aligned(self, param: Tensor, x: Tensor, core_dims: int) -> Tensor:
         """``param`` viewed to broadcast against ``x: (R, ..., core)``: ``(R, 1, ..., *param[1:])``.

@@ -7,7 +7,7 @@ import logging
 import math
 import time
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import torch
@@ -18,6 +18,7 @@ from .controllers import Controller, MomentFn
 from .costs import Cost
 from .errors import NumericalError
 from .features import StateFeatures, select
+from .lockstep import Evaluation, Evaluator, lockstep_lbfgs
 from .models.mgpr import MGPR, FitResult
 from .moments.fused_step import fused_propagate_step, fused_rollout
 from .moments.se import SETerms, se_moment_match_factor
@@ -160,21 +161,32 @@ class PolicyResult:
             averaged over the initial distributions).
         restart_costs: final objective of every restart (``inf`` for a failed one).
         best_restart: index of the kept restart.
-        evaluations: objective/gradient evaluations over all restarts.
+        evaluations: objective/gradient evaluations over all restarts (line searches included).
+        propagations: the propagations with a gradient that computed them: ``evaluations``
+            sequentially; with ``batched=True``, one per lockstep round (each gathers every
+            unfinished restart).
+        seconds: wall time of the search.
+        messages: the numerical problems met, one per restart that had any.
     """
 
     expected_cost: float
     restart_costs: list[float]
     best_restart: int
     evaluations: int
+    propagations: int
     seconds: float
     messages: list[str] = field(default_factory=list)
 
     def __str__(self) -> str:
         costs = ", ".join(f"{c:.4f}" for c in self.restart_costs)
+        batched = (
+            f" in {self.propagations} batched propagations"
+            if self.propagations != self.evaluations
+            else ""
+        )
         return (
             f"policy search: expected cost {self.expected_cost:.4f} (restart {self.best_restart} "
-            f"of [{costs}]), {self.evaluations} evaluations, {self.seconds:.1f} s"
+            f"of [{costs}]), {self.evaluations} evaluations{batched}, {self.seconds:.1f} s"
         )
 
 
@@ -392,15 +404,18 @@ class PILCO:
         one (:class:`~safe_pilco.safe.SafePILCO`); it returns one value per initial distribution
         ``(...)`` (a scalar is fine), averaged here, and may raise :class:`NumericalError`.
 
-        ``batched=True`` optimises the restarts together: a batch of ``restarts`` controllers
-        (:meth:`Controller.batched`, restart 0 from the current parameters) is propagated in one
-        pass and L-BFGS minimises the sum of the restarts' objectives (they are independent, so
-        the gradient of the sum holds each restart's own gradient; the line search is shared).
-        The objective then returns ``(R, ...)``. The best restart is kept as in the sequential
-        mode; a non-finite trial point makes the shared line search back off.
+        Each restart runs its own L-BFGS (strong-Wolfe line search, at most ``maxiter``
+        iterations). Restart 0 starts from the current parameters, later restarts from
+        ``controller.randomize()``. ``batched=True`` runs the restarts in lockstep
+        (:func:`~safe_pilco.lockstep.lockstep_lbfgs`): whenever every unfinished restart waits
+        for a value, one propagation of a batch of controllers (:meth:`Controller.batched`)
+        evaluates them all, and the objective then returns ``(k, ...)`` for the ``k``
+        unfinished restarts. Each restart follows the same path as in the sequential mode; only
+        the rounding of the batched evaluation differs. When a batched evaluation fails
+        (:class:`NumericalError`), its restarts are evaluated one by one, so that one failing
+        restart does not stop the others.
 
-        The gradient flows through the whole propagation (autograd). Restart 0 starts from the
-        current parameters, later restarts from ``controller.randomize()``. The restart with the
+        The gradient flows through the whole propagation (autograd). The restart with the
         lowest final objective is kept (a copy of its parameters); a restart whose objective or
         gradient becomes NaN/inf is rolled back to its last finite parameters and reported, and
         never returned as a NaN policy. The objective is the expected cost averaged over the
@@ -410,71 +425,123 @@ class PILCO:
             raise ValueError(f"maxiter, restarts: expected >= 1, got {maxiter}, {restarts}")
         start = time.perf_counter()
         gen = torch.Generator().manual_seed(seed) if seed is not None else None
-        if batched and restarts > 1:
-            return self._optimize_batched(maxiter, restarts, gen, objective, start, verbose)
-        best_state: dict[str, Tensor] | None = None
-        best_cost, best_index = math.inf, -1
-        restart_costs: list[float] = []
-        messages: list[str] = []
-        evaluations = 0
-        for r in range(restarts):
-            if r > 0:
-                self.controller.randomize(gen)
-            final, count, problem = self._lbfgs_restart(maxiter, objective)
-            evaluations += count
-            if problem is not None:
-                messages.append(
-                    f"restart {r}: {problem} (rolled back to the last finite parameters)"
-                )
-            restart_costs.append(final)
-            if verbose:
-                print(f"  policy restart {r}: expected cost {final:.4f}")
-            if final < best_cost:
-                best_cost, best_index = final, r
-                best_state = copy.deepcopy(self.controller.state_dict())
-        if best_state is None:
-            raise NumericalError(
-                "PILCO.optimize_policy: every restart failed: " + "; ".join(messages)
-            )
-        return self._keep(best_state, best_index, restart_costs, evaluations, start, messages)
-
-    def _optimize_batched(
-        self,
-        maxiter: int,
-        restarts: int,
-        gen: torch.Generator | None,
-        objective: Callable[[], Tensor] | None,
-        start: float,
-        verbose: bool,
-    ) -> PolicyResult:
+        options = {**_POLICY_LBFGS, "max_iter": maxiter}
         single = self.controller
-        batch = single.batched(restarts, gen)
-        self.controller = batch
-        try:
-            _, count, problem = self._lbfgs_restart(maxiter, objective)
+        names = _trainable_names(single)
+        if batched and restarts > 1:
+            batch = single.batched(restarts, gen)
+            starts = [[getattr(batch, name)[r].detach() for name in names] for r in range(restarts)]
+            try:
+                search = lockstep_lbfgs(starts, self._batch_evaluator(batch, objective), **options)
+            finally:
+                self.controller = single
             with torch.no_grad():
-                per_restart = self._per_restart(objective)
-        finally:
-            self.controller = single
-        costs = [math.inf] * restarts
-        if per_restart is not None:
-            costs = [c if math.isfinite(c) else math.inf for c in per_restart.tolist()]
-        messages = [] if problem is None else [f"batched restarts: {problem} (backed off)"]
+                for r, run in enumerate(search.runs):
+                    for name, value in zip(names, run.point, strict=True):
+                        getattr(batch, name)[r].copy_(value)
+            states = [batch.select(r) for r in range(restarts)]
+            runs, propagations = search.runs, search.calls
+        else:
+            states, runs = [], []
+            for r in range(restarts):
+                if r > 0:
+                    single.randomize(gen)
+                begin = [getattr(single, name).detach() for name in names]
+                run = lockstep_lbfgs([begin], self._single_evaluator(objective), **options).runs[0]
+                with torch.no_grad():
+                    for name, value in zip(names, run.point, strict=True):
+                        getattr(single, name).copy_(value)
+                states.append(copy.deepcopy(single.state_dict()))
+                runs.append(run)
+            propagations = sum(run.evaluations for run in runs)
+        costs = [run.value for run in runs]
+        messages = [
+            f"restart {r}: {run.problem} (rolled back to the last finite parameters)"
+            for r, run in enumerate(runs)
+            if run.problem is not None
+        ]
+        if verbose:
+            for r, cost in enumerate(costs):
+                print(f"  policy restart {r}: expected cost {cost:.4f}")
         best = min(range(restarts), key=lambda r: costs[r])
         if not math.isfinite(costs[best]):
             raise NumericalError(
-                "PILCO.optimize_policy: every batched restart failed: " + "; ".join(messages)
+                "PILCO.optimize_policy: every restart failed: " + "; ".join(messages)
             )
-        if verbose:
-            print(f"  batched policy restarts: expected costs {costs}")
-        return self._keep(batch.select(best), best, costs, count, start, messages)
+        evaluations = sum(run.evaluations for run in runs)
+        return self._keep(states[best], best, costs, (evaluations, propagations), start, messages)
+
+    def _single_evaluator(self, objective: Callable[[], Tensor] | None) -> Evaluator:
+        """:data:`~safe_pilco.lockstep.Evaluator` of one restart on the (unbatched) controller:
+        the point is written into its parameters."""
+
+        def evaluate(
+            indices: list[int], points: list[list[Tensor]], with_grad: bool
+        ) -> list[Evaluation]:
+            params = [getattr(self.controller, name) for name in _trainable_names(self.controller)]
+            with torch.no_grad():
+                for p, value in zip(params, points[0], strict=True):
+                    p.copy_(value)
+            value = self._objective_or_none(objective)
+            if value is None:
+                return [None]
+            if not with_grad:
+                return [(value.detach(), None)]
+            grads = torch.autograd.grad(value, params, allow_unused=True)
+            return [(value.detach(), _zeros_for_unused(grads, params))]
+
+        return evaluate
+
+    def _batch_evaluator(
+        self, batch: Controller, objective: Callable[[], Tensor] | None
+    ) -> Evaluator:
+        """:data:`~safe_pilco.lockstep.Evaluator` of a lockstep search: the restarts asked for
+        are written into a batch of that many controllers (one per set of restarts, made once
+        from ``batch``) and propagated together; leaves ``self.controller`` on that batch."""
+        names = _trainable_names(batch)
+        subsets: dict[tuple[int, ...], Controller] = {}
+
+        def evaluate(
+            indices: list[int], points: list[list[Tensor]], with_grad: bool
+        ) -> list[Evaluation]:
+            key = tuple(indices)
+            if key not in subsets:
+                subsets[key] = batch.subset(indices)
+            sub = subsets[key]
+            params = [getattr(sub, name) for name in names]
+            with torch.no_grad():
+                for j, point in enumerate(points):
+                    for p, value in zip(params, point, strict=True):
+                        p[j].copy_(value)
+            self.controller = sub
+            values = self._per_restart(objective)
+            if values is None:  # isolate the restart(s) that failed
+                if len(indices) == 1:
+                    return [None]
+                return [
+                    evaluate([i], [point], with_grad)[0]
+                    for i, point in zip(indices, points, strict=True)
+                ]
+            finite = torch.isfinite(values)
+            grads: list[Tensor] = []
+            if with_grad and bool(finite.any()):
+                raw = torch.autograd.grad(values[finite].sum(), params, allow_unused=True)
+                grads = _zeros_for_unused(raw, params)
+            return [
+                None
+                if not bool(finite[j])
+                else (values[j].detach(), [g[j] for g in grads] if with_grad else None)
+                for j in range(len(indices))
+            ]
+
+        return evaluate
 
     def _keep(
         self,
         state: dict[str, Tensor],
         best: int,
         costs: list[float],
-        evaluations: int,
+        counts: tuple[int, int],
         start: float,
         messages: list[str],
     ) -> PolicyResult:
@@ -485,7 +552,8 @@ class PILCO:
             expected_cost=costs[best],
             restart_costs=costs,
             best_restart=best,
-            evaluations=evaluations,
+            evaluations=counts[0],
+            propagations=counts[1],
             seconds=time.perf_counter() - start,
             messages=messages,
         )
@@ -513,63 +581,31 @@ class PILCO:
         return value.reshape(self.controller.batch_size, -1).mean(-1)
 
     def _objective_or_none(self, objective: Callable[[], Tensor] | None = None) -> Tensor | None:
-        """The scalar that L-BFGS minimises (the sum over a batch of restarts), or ``None``."""
+        """The scalar objective of an unbatched controller, or ``None`` (not finite, or it could
+        not be evaluated)."""
         value = self._per_restart(objective)
         if value is None:
             return None
         value = value.sum()
         return value if bool(torch.isfinite(value)) else None
 
-    def _lbfgs_restart(
-        self, maxiter: int, objective_fn: Callable[[], Tensor] | None = None
-    ) -> tuple[float, int, str | None]:
-        """One L-BFGS run from the current parameters.
 
-        Returns the final objective (``inf`` if none was finite), the number of evaluations and
-        the first numerical problem met (``None`` if there was none).
-        """
-        params = [p for p in self.controller.parameters() if p.requires_grad]
-        last_finite = [p.detach().clone() for p in params]
-        optimizer = torch.optim.LBFGS(
-            params,
-            lr=1.0,
-            max_iter=maxiter,
-            line_search_fn="strong_wolfe",
-            tolerance_grad=1e-7,
-            tolerance_change=1e-10,
-            history_size=20,
-        )
-        problems: list[str] = []
-        evaluations = 0
+#: L-BFGS settings of the policy search (``max_iter`` is ``optimize_policy``'s ``maxiter``).
+_POLICY_LBFGS = {
+    "lr": 1.0,
+    "line_search_fn": "strong_wolfe",
+    "tolerance_grad": 1e-7,
+    "tolerance_change": 1e-10,
+    "history_size": 20,
+}
 
-        def closure() -> Tensor:
-            nonlocal evaluations
-            evaluations += 1
-            optimizer.zero_grad()
-            objective = self._objective_or_none(objective_fn)
-            if objective is None:
-                problems.append("the objective became NaN/inf")
-            else:
-                objective.backward()
-                if all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in params):
-                    for keep, p in zip(last_finite, params, strict=True):
-                        keep.copy_(p.detach())
-                    return objective.detach()
-                problems.append("the gradient became NaN/inf")
-            # Make the line search back off: an infinite value with a zero gradient.
-            for p in params:
-                p.grad = torch.zeros_like(p)
-            return torch.tensor(math.inf, dtype=params[0].dtype)
 
-        optimizer.step(closure)
-        with torch.no_grad():
-            final = self._objective_or_none(objective_fn)
-            if final is None:
-                for keep, p in zip(last_finite, params, strict=True):
-                    p.copy_(keep)
-                final = self._objective_or_none(objective_fn)
-        value = float(final) if final is not None else math.inf
-        return value, evaluations, (problems[0] if problems else None)
+def _trainable_names(controller: Controller) -> list[str]:
+    return [name for name, p in controller.named_parameters() if p.requires_grad]
+
+
+def _zeros_for_unused(grads: Sequence[Tensor | None], params: Sequence[Tensor]) -> list[Tensor]:
+    return [torch.zeros_like(p) if g is None else g for g, p in zip(grads, params, strict=True)]
 
 
 def _first_bad_step(means: Tensor, covs: Tensor) -> int:

@@ -155,6 +155,23 @@ def test_propagation_benchmark_takes_the_state_dim_and_the_controller_size(tmp_p
     assert bad.returncode == 2 and "--state-dim: expected >= 2" in bad.stderr
 
 
+def test_restarts_benchmark_compares_equal_searches(tmp_path):
+    """A tiny run: both modes do the same restart-evaluations and reach the same costs (the
+    batched search runs each restart's own L-BFGS), in fewer batched propagations."""
+    out = tmp_path / "restarts.json"
+    cmd = [sys.executable, str(REPO / "benchmarks" / "bench_restarts.py"), "--n", "20"]
+    cmd += ["--restarts", "3", "--maxiter", "3", "--horizon", "3", "--repeats", "1"]
+    cmd += ["--threads", "1", "--out", str(out)]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    (row,) = json.loads(out.read_text())["rows"]
+    seq, bat = row["search_sequential"], row["search_batched"]
+    assert seq["evaluations"] == bat["evaluations"] == seq["propagations"]
+    assert bat["propagations"] < bat["evaluations"]
+    assert row["search_restart_cost_max_rel_gap"] < 1e-6
+    assert "restart costs differ by <=" in done.stdout
+
+
 def test_scaling_figure_joins_several_exact_files(plot_scaling, tmp_path):
     small = _write(tmp_path / "a.json", [_row(100, s=0.1)], {"100": [0.28, 0.9]})
     large = _write(tmp_path / "b.json", [_row(3000, s=9.0)])

@@ -395,6 +395,79 @@ def test_optimize_policy_batched_keeps_the_best_restart_and_finds_the_gain():
     assert float(pilco.controller.weight.detach()) == pytest.approx(-2.0, abs=0.1)
 
 
+@pytest.mark.parametrize("family", ["linear", "rbf"])
+def test_batched_restarts_follow_the_sequential_restarts(make_mgpr, family):
+    """Each restart of the lockstep search runs its own L-BFGS: the same evaluations, costs and
+    parameters as the sequential search from the same starts, up to the batch's rounding."""
+    if family == "linear":
+        runs = [_toy_linear_system() for _ in range(2)]
+    else:
+        runs = []
+        for _ in range(2):
+            ctrl = RBFController(2, 1, 6, 1.5, generator=torch.Generator().manual_seed(3))
+            m0 = torch.tensor([[0.3, -0.2], [-0.1, 0.4]], dtype=DT)
+            runs.append(_pilco(make_mgpr, ctrl, horizon=4, m0=m0))
+    sizes: list[int | None] = []
+
+    def objective_of(pilco):
+        def objective():
+            sizes.append(pilco.controller.batch_size)
+            return pilco.expected_cost()
+
+        return objective
+
+    seq = runs[0].optimize_policy(maxiter=6, restarts=3, seed=2, objective=objective_of(runs[0]))
+    assert set(sizes) == {None}
+    sizes.clear()
+    bat = runs[1].optimize_policy(
+        maxiter=6, restarts=3, seed=2, objective=objective_of(runs[1]), batched=True
+    )
+    assert sizes[0] == 3 and None not in sizes  # batched evaluations, gathered
+    assert bat.evaluations == seq.evaluations == seq.propagations
+    # one gathered evaluation per round: fewer propagations than restart-evaluations (and one
+    # more, without a gradient, for the final costs)
+    assert bat.propagations == len(sizes) - 1 < seq.evaluations
+    assert f"{bat.propagations} batched propagations" in str(bat)
+    # The batch's values and gradients differ from the single ones by rounding (1e-12, see the
+    # test above), which L-BFGS amplifies over its iterations; a shared line search, by
+    # contrast, ends the restarts at costs that differ in the second digit.
+    assert bat.restart_costs == pytest.approx(seq.restart_costs, rel=1e-6, abs=0)
+    assert bat.best_restart == seq.best_restart and bat.messages == seq.messages == []
+    assert runs[1].controller.batch_size is None
+    for (name, p_bat), p_seq in zip(
+        runs[1].controller.named_parameters(), runs[0].controller.parameters(), strict=True
+    ):
+        torch.testing.assert_close(p_bat, p_seq, rtol=1e-5, atol=1e-7, msg=name)
+
+
+def test_a_failing_restart_of_a_batch_fails_alone():
+    """The objective cannot be evaluated beyond the weight -1.5 (on the way to the deadbeat gain
+    -2): a batch holding such a restart is evaluated restart by restart, and each restart backs
+    off exactly as it does in the sequential search."""
+    from safe_pilco import NumericalError
+
+    results = []
+    for batched in (False, True):
+        pilco = _toy_linear_system()
+
+        def objective(pilco=pilco):
+            if bool((pilco.controller.weight < -1.5).any()):
+                raise NumericalError("test: weight below -1.5")
+            return pilco.expected_cost()
+
+        results.append(
+            pilco.optimize_policy(
+                maxiter=15, restarts=3, seed=1, objective=objective, batched=batched
+            )
+        )
+        assert float(pilco.controller.weight.detach()) >= -1.5
+    seq, bat = results
+    assert len(seq.messages) >= 2 and bat.messages == seq.messages
+    assert "the objective became NaN/inf (rolled back" in seq.messages[0]
+    assert bat.evaluations == seq.evaluations
+    assert bat.restart_costs == pytest.approx(seq.restart_costs, rel=1e-6, abs=0)
+
+
 def test_batched_api_errors():
     ctrl = LinearController(2, 1)
     with pytest.raises(ValueError, match="restarts"):

@@ -1,0 +1,267 @@
+"""L-BFGS on several independent problems in lockstep, their evaluations gathered into one call.
+
+Each problem ``r`` (a policy restart, say) keeps its own parameters and its own
+:class:`torch.optim.LBFGS`: its own curvature history, step lengths and strong-Wolfe line
+search. It therefore takes exactly the path it would take alone. Only the evaluations are
+shared: whenever every unfinished problem waits for an objective value, one call
+
+    ``evaluate(indices, points, with_grad) -> [(value, grads) | None, ...]``
+
+computes them all, e.g. in one batched propagation of ``len(indices)`` controllers. Problems
+finish at different times; later calls carry only the unfinished ones.
+
+The optimisers run in worker threads that block while ``evaluate`` runs in the calling thread,
+so ``evaluate`` may build and differentiate autograd graphs as usual. One problem runs in the
+calling thread without workers.
+
+Numerical trouble is handled per problem. An evaluation that is ``None`` (the caller could not
+evaluate that point), non-finite, or has a non-finite gradient is reported to that problem's
+line search as ``+inf`` with a zero gradient, so the search backs off. Each problem keeps its
+last point with a finite value and gradient, and returns to it when its final point is not
+finite.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor
+
+#: One problem's evaluation: the objective (a 0-dim tensor) and, when asked for, its gradient
+#: with respect to each parameter (same shapes); ``None`` when the point could not be evaluated.
+Evaluation = tuple[Tensor, list[Tensor] | None] | None
+
+#: ``evaluate(indices, points, with_grad)``: ``points[j]`` holds the parameters of problem
+#: ``indices[j]``; returns one :data:`Evaluation` per index, in order. Must not modify ``points``.
+Evaluator = Callable[[list[int], list[list[Tensor]], bool], Sequence[Evaluation]]
+
+
+@dataclass
+class LockstepRun:
+    """Outcome of one problem.
+
+    Attributes:
+        point: the final parameters (detached copies), or the last finite point when the final
+            one did not evaluate to a finite value.
+        value: the objective at ``point`` (``inf`` when no point was finite).
+        evaluations: objective/gradient evaluations of this problem (line search included).
+        problem: the first numerical problem met (``None`` if there was none).
+    """
+
+    point: list[Tensor]
+    value: float
+    evaluations: int
+    problem: str | None
+
+
+@dataclass
+class LockstepResult:
+    """Outcome of :func:`lockstep_lbfgs`: one :class:`LockstepRun` per problem, and ``calls``,
+    the number of gradient calls of ``evaluate`` (each gathering every unfinished problem)."""
+
+    runs: list[LockstepRun]
+    calls: int
+
+
+class _Stopped(Exception):
+    """Raised inside a worker's closure when the search is being abandoned."""
+
+
+class _Problem:
+    """One problem's parameters, optimiser and bookkeeping."""
+
+    def __init__(self, start: Sequence[Tensor], options: dict[str, Any]) -> None:
+        self.params = [t.detach().clone().requires_grad_(True) for t in start]
+        self.last_finite = [t.detach().clone() for t in start]
+        self.optimizer = torch.optim.LBFGS(self.params, **options)
+        self.evaluations = 0
+        self.problem: str | None = None
+
+    def point(self) -> list[Tensor]:
+        return [p.detach() for p in self.params]
+
+    def absorb(self, evaluation: Evaluation) -> Tensor:
+        """The value handed to L-BFGS for ``evaluation``, the gradients set on the parameters."""
+        problem = "the objective became NaN/inf"
+        if evaluation is not None and bool(torch.isfinite(evaluation[0])):
+            value, grads = evaluation
+            if grads is None or len(grads) != len(self.params):
+                raise ValueError(
+                    f"evaluate: expected {len(self.params)} gradients per problem, got "
+                    f"{None if grads is None else len(grads)}"
+                )
+            if all(bool(torch.isfinite(g).all()) for g in grads):
+                for keep, p, g in zip(self.last_finite, self.params, grads, strict=True):
+                    if g.shape != p.shape:
+                        raise ValueError(
+                            f"evaluate: a gradient of shape {tuple(g.shape)} for a parameter "
+                            f"of shape {tuple(p.shape)}"
+                        )
+                    p.grad = g.detach().to(p).contiguous()  # L-BFGS views it flat
+                    keep.copy_(p.detach())
+                return value.detach().reshape(())
+            problem = "the gradient became NaN/inf"
+        if self.problem is None:
+            self.problem = problem
+        for p in self.params:
+            p.grad = torch.zeros_like(p)
+        return torch.tensor(math.inf, dtype=self.params[0].dtype)
+
+
+def lockstep_lbfgs(
+    starts: Sequence[Sequence[Tensor]], evaluate: Evaluator, **lbfgs_options: Any
+) -> LockstepResult:
+    """Minimise ``len(starts)`` independent objectives, each by its own L-BFGS, in lockstep.
+
+    Args:
+        starts: the starting parameters of each problem (a list of tensors per problem; they are
+            copied, not modified).
+        evaluate: the :data:`Evaluator`, always called in the calling thread.
+        lbfgs_options: keyword arguments of :class:`torch.optim.LBFGS` (the same for every
+            problem), e.g. ``max_iter``, ``line_search_fn="strong_wolfe"``.
+
+    Returns:
+        :class:`LockstepResult`. Each run is what the same L-BFGS run alone on its problem would
+        return, given the same evaluations. After the searches, one call without gradients
+        evaluates every final point (and one more the last finite points of the problems whose
+        final point was not finite).
+
+    Exceptions raised by ``evaluate`` or inside an optimiser stop every problem and propagate.
+    """
+    if len(starts) == 0:
+        raise ValueError("starts: expected at least one problem, got none")
+    problems = [_Problem(start, lbfgs_options) for start in starts]
+    if len(problems) == 1:
+        calls = _run_alone(problems[0], evaluate)
+    else:
+        calls = _run_in_lockstep(problems, evaluate)
+    return LockstepResult(_finish(problems, evaluate), calls)
+
+
+def _checked(outs: Sequence[Evaluation], expected: int) -> Sequence[Evaluation]:
+    if len(outs) != expected:
+        raise ValueError(f"evaluate: expected {expected} evaluations, got {len(outs)}")
+    return outs
+
+
+def _run_alone(problem: _Problem, evaluate: Evaluator) -> int:
+    def closure() -> Tensor:
+        problem.evaluations += 1
+        problem.optimizer.zero_grad()
+        return problem.absorb(_checked(evaluate([0], [problem.point()], True), 1)[0])
+
+    problem.optimizer.step(closure)
+    return problem.evaluations
+
+
+class _Rendezvous:
+    """Shared state of the workers and the evaluating thread, guarded by ``cond``."""
+
+    def __init__(self, count: int) -> None:
+        self.cond = threading.Condition()
+        self.waiting: dict[int, list[Tensor]] = {}
+        self.answers: dict[int, Evaluation] = {}
+        self.running = set(range(count))
+        self.stop = False
+        self.failure: BaseException | None = None
+
+
+def _run_in_lockstep(problems: list[_Problem], evaluate: Evaluator) -> int:
+    meet = _Rendezvous(len(problems))
+
+    def closure_of(r: int) -> Callable[[], Tensor]:
+        problem = problems[r]
+
+        def closure() -> Tensor:
+            problem.evaluations += 1
+            problem.optimizer.zero_grad()
+            with meet.cond:
+                meet.waiting[r] = problem.point()
+                meet.cond.notify_all()
+                meet.cond.wait_for(lambda: r in meet.answers or meet.stop)
+                if r not in meet.answers:
+                    raise _Stopped
+                evaluation = meet.answers.pop(r)
+            return problem.absorb(evaluation)
+
+        return closure
+
+    def work(r: int) -> None:
+        try:
+            problems[r].optimizer.step(closure_of(r))
+        except _Stopped:
+            pass
+        except BaseException as exc:  # handed to the calling thread, which re-raises it
+            with meet.cond:
+                if meet.failure is None:
+                    meet.failure = exc
+                meet.stop = True
+        finally:
+            with meet.cond:
+                meet.running.discard(r)
+                meet.cond.notify_all()
+
+    workers = [
+        threading.Thread(target=work, args=(r,), name=f"lockstep-lbfgs-{r}", daemon=True)
+        for r in range(len(problems))
+    ]
+    for worker in workers:
+        worker.start()
+    calls = 0
+    try:
+        while True:
+            with meet.cond:
+                meet.cond.wait_for(lambda: meet.stop or len(meet.waiting) == len(meet.running))
+                if meet.stop or not meet.running:
+                    break
+                indices = sorted(meet.waiting)
+                points = [meet.waiting.pop(r) for r in indices]
+            outs = _checked(evaluate(indices, points, True), len(indices))
+            calls += 1
+            with meet.cond:
+                meet.answers.update(zip(indices, outs, strict=True))
+                meet.cond.notify_all()
+    except BaseException:
+        with meet.cond:
+            meet.stop = True
+            meet.cond.notify_all()
+        raise
+    finally:
+        for worker in workers:
+            worker.join()
+    if meet.failure is not None:
+        raise meet.failure
+    return calls
+
+
+def _finish(problems: list[_Problem], evaluate: Evaluator) -> list[LockstepRun]:
+    """Evaluate the final points; return to the last finite point where the final one is not."""
+    indices = list(range(len(problems)))
+    with torch.no_grad():
+        finals = _values(evaluate(indices, [p.point() for p in problems], False), len(problems))
+        bad = [r for r in indices if not math.isfinite(finals[r])]
+        if bad:
+            for r in bad:
+                for keep, p in zip(problems[r].last_finite, problems[r].params, strict=True):
+                    p.copy_(keep)
+            again = _values(evaluate(bad, [problems[r].point() for r in bad], False), len(bad))
+            for r, value in zip(bad, again, strict=True):
+                finals[r] = value
+    return [
+        LockstepRun(
+            [t.clone() for t in p.point()],
+            finals[r] if math.isfinite(finals[r]) else math.inf,
+            p.evaluations,
+            p.problem,
+        )
+        for r, p in enumerate(problems)
+    ]
+
+
+def _values(outs: Sequence[Evaluation], expected: int) -> list[float]:
+    return [math.inf if o is None else float(o[0]) for o in _checked(outs, expected)]
