@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 import threading
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -51,12 +52,14 @@ class LockstepRun:
         value: the objective at ``point`` (``inf`` when no point was finite).
         evaluations: objective/gradient evaluations of this problem (line search included).
         problem: the first numerical problem met (``None`` if there was none).
+        rolled_back: whether ``point`` is the last finite point rather than the final one.
     """
 
     point: list[Tensor]
     value: float
     evaluations: int
     problem: str | None
+    rolled_back: bool
 
 
 @dataclass
@@ -66,6 +69,10 @@ class LockstepResult:
 
     runs: list[LockstepRun]
     calls: int
+
+
+#: How many recent finite evaluations each problem remembers (see :func:`_known_value`).
+_RECENT = 8
 
 
 class _Stopped(Exception):
@@ -81,6 +88,9 @@ class _Problem:
         self.optimizer = torch.optim.LBFGS(self.params, **options)
         self.evaluations = 0
         self.problem: str | None = None
+        # the last few finite evaluations, (point, value): L-BFGS ends on a point its line
+        # search evaluated, so the final value is usually known without evaluating it again
+        self.recent: deque[tuple[list[Tensor], float]] = deque(maxlen=_RECENT)
 
     def point(self) -> list[Tensor]:
         return [p.detach() for p in self.params]
@@ -104,6 +114,7 @@ class _Problem:
                         )
                     p.grad = g.detach().to(p).contiguous()  # L-BFGS views it flat
                     keep.copy_(p.detach())
+                self.recent.append(([p.detach().clone() for p in self.params], float(value)))
                 return value.detach().reshape(())
             problem = "the gradient became NaN/inf"
         if self.problem is None:
@@ -127,9 +138,10 @@ def lockstep_lbfgs(
 
     Returns:
         :class:`LockstepResult`. Each run is what the same L-BFGS run alone on its problem would
-        return, given the same evaluations. After the searches, one call without gradients
-        evaluates every final point (and one more the last finite points of the problems whose
-        final point was not finite).
+        return, given the same evaluations. A final point's value is taken from the search when
+        it evaluated that point (L-BFGS normally ends on one); otherwise one call without
+        gradients evaluates the final points still unknown (and one more the last finite points
+        of the problems whose final point was not finite).
 
     Exceptions raised by ``evaluate`` or inside an optimiser stop every problem and propagate.
     """
@@ -239,29 +251,49 @@ def _run_in_lockstep(problems: list[_Problem], evaluate: Evaluator) -> int:
     return calls
 
 
+def _known_value(problem: _Problem) -> float | None:
+    """The value of ``problem``'s current point if one of its recent evaluations was there."""
+    point = problem.point()
+    for seen, value in reversed(problem.recent):
+        if all(torch.equal(a, b) for a, b in zip(seen, point, strict=True)):
+            return value
+    return None
+
+
 def _finish(problems: list[_Problem], evaluate: Evaluator) -> list[LockstepRun]:
-    """Evaluate the final points; return to the last finite point where the final one is not."""
-    indices = list(range(len(problems)))
-    with torch.no_grad():
-        finals = _values(evaluate(indices, [p.point() for p in problems], False), len(problems))
-        bad = [r for r in indices if not math.isfinite(finals[r])]
-        if bad:
-            for r in bad:
-                for keep, p in zip(problems[r].last_finite, problems[r].params, strict=True):
-                    p.copy_(keep)
-            again = _values(evaluate(bad, [problems[r].point() for r in bad], False), len(bad))
-            for r, value in zip(bad, again, strict=True):
-                finals[r] = value
+    """The final points' values (evaluated unless already known); return to the last finite
+    point where the final one is not finite."""
+    finals = _current_values(problems, list(range(len(problems))), evaluate)
+    bad = [r for r, value in enumerate(finals) if not math.isfinite(value)]
+    for r in bad:
+        with torch.no_grad():
+            for keep, p in zip(problems[r].last_finite, problems[r].params, strict=True):
+                p.copy_(keep)
+    for r, value in zip(bad, _current_values(problems, bad, evaluate), strict=True):
+        finals[r] = value
     return [
         LockstepRun(
             [t.clone() for t in p.point()],
             finals[r] if math.isfinite(finals[r]) else math.inf,
             p.evaluations,
             p.problem,
+            r in bad,
         )
         for r, p in enumerate(problems)
     ]
 
 
-def _values(outs: Sequence[Evaluation], expected: int) -> list[float]:
-    return [math.inf if o is None else float(o[0]) for o in _checked(outs, expected)]
+def _current_values(
+    problems: list[_Problem], indices: list[int], evaluate: Evaluator
+) -> list[float]:
+    """The values at the current points of ``problems[indices]``: known ones reused, the
+    others evaluated in one call without gradients (``inf`` where not evaluable)."""
+    values = [_known_value(problems[r]) for r in indices]
+    unknown = [j for j, value in enumerate(values) if value is None]
+    if unknown:
+        rows = [indices[j] for j in unknown]
+        with torch.no_grad():
+            outs = _checked(evaluate(rows, [problems[r].point() for r in rows], False), len(rows))
+        for j, out in zip(unknown, outs, strict=True):
+            values[j] = math.inf if out is None else float(out[0])
+    return [math.inf if v is None else v for v in values]

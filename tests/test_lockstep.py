@@ -84,6 +84,8 @@ def test_each_problem_follows_its_own_lbfgs_path_exactly():
         assert sum(r in c for c in calls) == counts[r]
     # evaluate always runs in the calling thread; the starts are not modified
     assert all(t is threading.current_thread() for t in threads)
+    # L-BFGS ended each problem on a point it had evaluated: no evaluation without gradients
+    assert len(threads) == len(calls)
     for s, b in zip(starts, before, strict=True):
         assert torch.equal(s[0], b)
 
@@ -200,3 +202,60 @@ def test_non_contiguous_gradients_are_accepted():
     for run in result.runs:
         torch.testing.assert_close(run.point[0], target, rtol=0, atol=1e-9)
         assert run.problem is None
+
+
+def test_a_problem_ending_on_a_non_finite_point_returns_to_its_last_finite_one():
+    """From its 4th evaluation on, problem 0 is never finite again: the search backs off and
+    ends on a finite point it evaluated, and the value reported is that point's."""
+    calls = 0
+    finite_points: list[torch.Tensor] = []
+
+    def evaluate(indices, points, with_grad):
+        nonlocal calls
+        out = []
+        for r, (x,) in zip(indices, points, strict=True):
+            if r == 0 and with_grad:
+                calls += 1
+            if (
+                r == 0
+                and (calls > 3 or not with_grad)
+                and not any(torch.equal(x, s) for s in finite_points)
+            ):
+                out.append((torch.tensor(math.nan, dtype=DT), None))
+                continue
+            x = x.clone().requires_grad_(True)
+            value = rosenbrock(x, SCALES[r])
+            if r == 0:
+                finite_points.append(x.detach().clone())
+            out.append((value.detach(), list(torch.autograd.grad(value, [x]))))
+        return out
+
+    starts = [[torch.tensor(s, dtype=DT)] for s in STARTS[:2]]
+    result = lockstep_lbfgs(starts, evaluate, **OPTIONS)
+    run = result.runs[0]
+    assert run.problem == "the objective became NaN/inf"
+    assert any(torch.equal(run.point[0], s) for s in finite_points[:3])
+    assert run.value == float(rosenbrock(run.point[0], SCALES[0]))
+    assert not result.runs[1].rolled_back and result.runs[1].problem is None
+
+
+def test_a_non_finite_final_point_is_rolled_back():
+    """Where L-BFGS stops on a point that is not finite (and not known from the search), the
+    run returns the last finite point and its value."""
+    from safe_pilco.lockstep import _finish, _Problem
+
+    finite, broken = torch.tensor([0.5, 0.5], dtype=DT), torch.tensor([math.nan, 0.0], dtype=DT)
+    problem = _Problem([finite], OPTIONS)
+    with torch.no_grad():
+        problem.params[0].copy_(broken)
+    asked: list[torch.Tensor] = []
+
+    def evaluate(indices, points, with_grad):
+        assert not with_grad
+        asked.extend(x.clone() for (x,) in points)
+        return [(rosenbrock(x, 1.0), None) for (x,) in points]
+
+    (run,) = _finish([problem], evaluate)
+    assert run.rolled_back and torch.equal(run.point[0], finite)
+    assert run.value == float(rosenbrock(finite, 1.0))
+    assert len(asked) == 2 and torch.equal(asked[1], finite)

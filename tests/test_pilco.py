@@ -424,9 +424,9 @@ def test_batched_restarts_follow_the_sequential_restarts(make_mgpr, family):
     )
     assert sizes[0] == 3 and None not in sizes  # batched evaluations, gathered
     assert bat.evaluations == seq.evaluations == seq.propagations
-    # one gathered evaluation per round: fewer propagations than restart-evaluations (and one
-    # more, without a gradient, for the final costs)
-    assert bat.propagations == len(sizes) - 1 < seq.evaluations
+    # one gathered evaluation per round: fewer propagations than restart-evaluations (the
+    # final costs are known from the searches' last evaluations)
+    assert bat.propagations == len(sizes) < seq.evaluations
     assert f"{bat.propagations} batched propagations" in str(bat)
     # The batch's values and gradients differ from the single ones by rounding (1e-12, see the
     # test above), which L-BFGS amplifies over its iterations; a shared line search, by

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import torch
@@ -19,6 +20,7 @@ from .._validation import (
 )
 from ..errors import NumericalError
 from ..linalg import jittered_cholesky
+from ..lockstep import Evaluation, lockstep_lbfgs
 from ..moments.se import SETerms, se_ard_kernel, se_moment_match
 
 logger = logging.getLogger(__name__)
@@ -30,6 +32,13 @@ logger = logging.getLogger(__name__)
 CURB_POWER = 30
 LENGTHSCALE_CURB = 100.0
 SNR_CURB = 500.0
+#: L-BFGS settings of the evidence maximisation (``max_iter`` is ``fit``'s ``maxiter``).
+_FIT_LBFGS = {
+    "lr": 1.0,
+    "line_search_fn": "strong_wolfe",
+    "tolerance_grad": 1e-9,
+    "tolerance_change": 1e-12,
+}
 
 
 @dataclass
@@ -404,61 +413,37 @@ class MGPR(nn.Module):
                     d + 0.5 * torch.randn(d.shape, generator=gen, dtype=d.dtype).to(d)
                     for d in defaults
                 ] + self._restart_extra_parameters(gen)
-            params = [p.clone().requires_grad_(True) for p in init]
-            optimizer = torch.optim.LBFGS(
-                params,
-                lr=1.0,
-                max_iter=maxiter,
-                line_search_fn="strong_wolfe",
-                tolerance_grad=1e-9,
-                tolerance_change=1e-12,
-            )
 
-            last_finite = [p.detach().clone() for p in params]
-
-            def objective(params: list[Tensor] = params) -> Tensor:
+            def objective(params: Sequence[Tensor]) -> Tensor:
                 obj = -self._log_evidence(*params)
                 return obj + self._curb(*params[:3], log_x_std) if curb else obj
 
-            def closure(
-                params: list[Tensor] = params,
-                optimizer: torch.optim.LBFGS = optimizer,
-                last_finite: list[Tensor] = last_finite,
-            ) -> Tensor:
-                optimizer.zero_grad()
+            def evaluate(
+                indices: list[int], points: list[list[Tensor]], with_grad: bool
+            ) -> list[Evaluation]:
+                params = [t.detach().clone().requires_grad_(with_grad) for t in points[0]]
                 try:
                     total = objective(params).sum()
                 except NumericalError:
-                    total = None
-                if total is not None and bool(torch.isfinite(total)):
-                    total.backward()
-                    if all(bool(torch.isfinite(p.grad).all()) for p in params):
-                        for keep, p in zip(last_finite, params, strict=True):
-                            keep.copy_(p.detach())
-                        return total.detach()
-                # A trial point of the line search overflowed: report an infinite value with
-                # a zero gradient so that the search backs off.
-                for p in params:
-                    p.grad = torch.zeros_like(p)
-                return torch.tensor(math.inf, dtype=X.dtype)
+                    return [None]  # e.g. a trial point whose kernel matrix is not PD
+                if not (with_grad and bool(torch.isfinite(total))):
+                    return [(total.detach(), None)]
+                return [(total.detach(), list(torch.autograd.grad(total, params)))]
 
+            point = [t.detach().clone() for t in init]
             try:
-                optimizer.step(closure)
+                options = {**_FIT_LBFGS, "max_iter": maxiter}
+                (run,) = lockstep_lbfgs([init], evaluate, **options).runs
+                point = run.point
+                if run.rolled_back:
+                    messages.append(f"restart {r}: rolled back to the last finite point")
                 with torch.no_grad():
-                    try:
-                        obj = objective()
-                    except NumericalError:
-                        obj = torch.full((self.output_dim,), math.inf, dtype=X.dtype)
-                    if not bool(torch.isfinite(obj).all()):
-                        for keep, p in zip(last_finite, params, strict=True):
-                            p.copy_(keep)
-                        messages.append(f"restart {r}: rolled back to the last finite point")
-                        obj = objective()
+                    obj = objective(point)
             except (NumericalError, RuntimeError) as exc:
                 messages.append(f"restart {r} failed: {exc}")
                 obj = torch.full((self.output_dim,), math.inf, dtype=X.dtype, device=X.device)
             obj = torch.where(torch.isfinite(obj), obj, torch.full_like(obj, math.inf))
-            candidates.append([p.detach().clone() for p in params])
+            candidates.append(point)
             objectives.append(obj.detach())
             if verbose:
                 print(f"  GP restart {r}: objective per output {obj.tolist()}")
