@@ -172,6 +172,22 @@ def test_restarts_benchmark_compares_equal_searches(tmp_path):
     assert "restart costs differ by <=" in done.stdout
 
 
+def test_fit_benchmark_times_both_gradients_and_a_fit(tmp_path):
+    out = tmp_path / "fit.json"
+    cmd = [sys.executable, str(REPO / "benchmarks" / "bench_fit.py"), "--sizes", "30"]
+    cmd += ["--restarts", "1", "--maxiter", "3", "--repeats", "1", "--threads", "1"]
+    cmd += ["--out", str(out)]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    (row,) = json.loads(out.read_text())["rows"]
+    assert row["n"] == 30 and row["analytic_s"] > 0 and row["autograd_s"] > 0
+    assert row["grad_max_rel_diff"] < 1e-9  # the two gradients agree
+    assert row["fit_evidence_calls"] >= 3 and len(row["log_evidence"]) == 4
+    assert row["fit_autograd_s"] > 0 and len(row["log_evidence_autograd"]) == 4
+    bad = subprocess.run([*cmd[:2], "--sizes", "1"], capture_output=True, text=True)
+    assert bad.returncode == 2 and "--sizes: expected >= 2 transitions" in bad.stderr
+
+
 def test_scaling_figure_joins_several_exact_files(plot_scaling, tmp_path):
     small = _write(tmp_path / "a.json", [_row(100, s=0.1)], {"100": [0.28, 0.9]})
     large = _write(tmp_path / "b.json", [_row(3000, s=9.0)])

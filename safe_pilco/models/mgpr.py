@@ -22,6 +22,7 @@ from ..errors import NumericalError
 from ..linalg import jittered_cholesky
 from ..lockstep import Evaluation, lockstep_lbfgs
 from ..moments.se import SETerms, se_ard_kernel, se_moment_match
+from .evidence import se_log_evidence
 
 logger = logging.getLogger(__name__)
 
@@ -351,14 +352,10 @@ class MGPR(nn.Module):
         return self._log_evidence(*self._raw_parameters())
 
     def _log_evidence(self, log_ell: Tensor, log_sf2: Tensor, raw_noise: Tensor) -> Tensor:
-        K = self._noisy_gram((-log_ell).exp(), log_sf2, self.noise_floor + raw_noise.exp())
-        chol, info = torch.linalg.cholesky_ex(K)
-        if bool((info > 0).any()):
-            chol, _ = jittered_cholesky(K, name="MGPR kernel matrix during fit")
-        alpha = torch.cholesky_solve(self._Y.T[..., None], chol)
-        fit_term = -0.5 * (self._Y.T[..., None] * alpha).sum((-2, -1))
-        log_det = chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)
-        return fit_term - log_det - 0.5 * self.num_data * math.log(2 * math.pi)
+        noise = self.noise_floor + raw_noise.exp()
+        return se_log_evidence(
+            self._X, self._Y, log_ell, log_sf2, noise, name="MGPR kernel matrix during fit"
+        )
 
     def _curb(
         self, log_ell: Tensor, log_sf2: Tensor, raw_noise: Tensor, log_x_std: Tensor

@@ -1,0 +1,117 @@
+"""Tests of safe_pilco.models.evidence: the SE-ARD log evidence and its analytic gradient."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import pytest
+import torch
+
+from safe_pilco.models.evidence import se_log_evidence
+
+DT = torch.float64
+
+
+def _problem(n: int = 12, E: int = 3, D: int = 2, seed: int = 0):
+    gen = torch.Generator().manual_seed(seed)
+    X = 2.0 * torch.randn(n, E, generator=gen, dtype=DT) + 3.0  # off-centre on purpose
+    Y = torch.sin(X[:, :D]) + 0.1 * torch.randn(n, D, generator=gen, dtype=DT)
+    log_ell = (0.3 * torch.randn(D, E, generator=gen, dtype=DT)).requires_grad_(True)
+    log_sf2 = (0.2 * torch.randn(D, generator=gen, dtype=DT)).requires_grad_(True)
+    noise = (0.01 + 0.05 * torch.rand(D, generator=gen, dtype=DT)).requires_grad_(True)
+    return X, Y, log_ell, log_sf2, noise
+
+
+def _textbook(X, Y, log_ell, log_sf2, noise):
+    """log N(y_a | 0, K_a) by explicit distances, slogdet and solve: an independent oracle."""
+    out = []
+    n = X.shape[0]
+    for a in range(Y.shape[1]):
+        d = (X[:, None, :] - X[None, :, :]) / log_ell[a].exp()
+        K = log_sf2[a].exp() * torch.exp(-0.5 * d.square().sum(-1))
+        K = K + noise[a] * torch.eye(n, dtype=X.dtype)
+        y = Y[:, a]
+        out.append(
+            -0.5 * y @ torch.linalg.solve(K, y)
+            - 0.5 * torch.linalg.slogdet(K)[1]
+            - 0.5 * n * math.log(2 * math.pi)
+        )
+    return torch.stack(out)
+
+
+def test_value_and_gradient_match_the_textbook_formula():
+    X, Y, log_ell, log_sf2, noise = _problem(n=40, E=4, D=3)
+    params = [log_ell, log_sf2, noise]
+    weights = torch.tensor([1.0, -0.5, 2.0], dtype=DT)  # an arbitrary incoming gradient
+    got = se_log_evidence(X, Y, *params)
+    want = _textbook(X, Y, *params)
+    torch.testing.assert_close(got, want, rtol=1e-11, atol=1e-11)
+    g_got = torch.autograd.grad((got * weights).sum(), params)
+    g_want = torch.autograd.grad((want * weights).sum(), params)
+    for a, b in zip(g_got, g_want, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-8, atol=1e-9)
+
+
+def test_gradcheck_in_float64():
+    X, Y, log_ell, log_sf2, noise = _problem(n=7, E=2, D=2, seed=3)
+    assert torch.autograd.gradcheck(
+        lambda a, b, c: se_log_evidence(X, Y, a, b, c), (log_ell, log_sf2, noise)
+    )
+
+
+def _composed_jittered(X, Y, log_ell, log_sf2, noise):
+    """The evidence composed of torch operations around ``jittered_cholesky`` (autograd then
+    differentiates the jitter's scale too): the oracle for the jittered case."""
+    from safe_pilco.linalg import jittered_cholesky
+
+    d = (X[:, None, :] - X[None, :, :]) / log_ell.exp()[:, None, None, :]
+    K = log_sf2.exp()[:, None, None] * torch.exp(-0.5 * d.square().sum(-1))
+    K = K + noise[:, None, None] * torch.eye(X.shape[0], dtype=X.dtype)
+    chol, _ = jittered_cholesky(K, name="oracle")
+    alpha = torch.cholesky_solve(Y.T[..., None], chol).squeeze(-1)
+    log_det = chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)
+    return -0.5 * (Y.T * alpha).sum(-1) - log_det - 0.5 * X.shape[0] * math.log(2 * math.pi)
+
+
+def test_jittered_factorisation_differentiates_the_jittered_matrix():
+    """Duplicate inputs and a tiny noise make K singular in float64: the jittered Cholesky
+    factorises K + c·mean(diag K)·I, and the gradient is that matrix's, the jitter's
+    dependence on the diagonal included."""
+    X, Y, log_ell, log_sf2, _ = _problem(n=6, E=2, D=2, seed=1)
+    X, Y = torch.cat([X, X[:3]]), torch.cat([Y, Y[:3]])
+    noise = torch.tensor([1e-20, 1e-3], dtype=DT, requires_grad=True)
+    params = [log_ell, log_sf2, noise]
+    with pytest.warns(RuntimeWarning, match="test matrix: Cholesky needed a diagonal jitter"):
+        value = se_log_evidence(X, Y, *params, name="test matrix")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        want = _composed_jittered(X, Y, *params)
+    torch.testing.assert_close(value, want, rtol=1e-7, atol=1e-9)  # K is near singular
+    for got, ref in zip(
+        torch.autograd.grad(value.sum(), params),
+        torch.autograd.grad(want.sum(), params),
+        strict=True,
+    ):
+        torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-5)
+
+
+def test_gradients_with_respect_to_the_data_are_refused():
+    X, Y, log_ell, log_sf2, noise = _problem()
+    X = X.requires_grad_(True)
+    value = se_log_evidence(X, Y, log_ell, log_sf2, noise)
+    with pytest.raises(RuntimeError, match="with respect to X and Y are not implemented"):
+        value.sum().backward()
+
+
+def test_float32_follows_the_inputs():
+    X, Y, log_ell, log_sf2, noise = _problem(n=20)
+    args = [t.detach().float() for t in (X, Y, log_ell, log_sf2, noise)]
+    for t in args[2:]:
+        t.requires_grad_(True)
+    value = se_log_evidence(*args)
+    assert value.dtype == torch.float32
+    grads = torch.autograd.grad(value.sum(), args[2:])
+    assert all(g.dtype == torch.float32 for g in grads)
+    want = se_log_evidence(X, Y, log_ell, log_sf2, noise)
+    torch.testing.assert_close(value.double(), want.detach(), rtol=1e-4, atol=1e-4)
