@@ -12,7 +12,10 @@ outputs, float64, ``n`` random transitions. Per ``n``:
   the outputs in the table).
 
     python benchmarks/bench_fit.py [--sizes 100 300 1000] [--restarts 2] [--maxiter 100]
-        [--repeats 5] [--threads 2] [--no-fit] [--out FILE]
+        [--repeats 5] [--threads 2] [--no-fit] [--inducing M] [--out FILE]
+
+``--inducing M`` times ``SparseMGPR`` (the FITC evidence, ``fitc_log_evidence``, against
+autograd through its composed Woodbury form) instead of the exact ``MGPR``.
 
 Prints a table and writes JSON (default ``benchmarks/results/fit.json``).
 """
@@ -27,22 +30,28 @@ import time
 from pathlib import Path
 
 
-def problem(n: int):
+def problem(n: int, inducing: int | None = None):
     import torch
 
     from safe_pilco import MGPR
+    from safe_pilco.models.sparse import SparseMGPR
 
     gen = torch.Generator().manual_seed(0)
     X = torch.randn(n, 5, generator=gen, dtype=torch.float64)
     Y = 0.1 * torch.sin(X[:, :4] + X[:, 4:]) + 0.01 * torch.randn(
         n, 4, generator=gen, dtype=torch.float64
     )
+    if inducing is not None:
+        return SparseMGPR(X, Y, num_inducing=inducing)
     return MGPR(X, Y)
 
 
-def composed_log_evidence(model, log_ell, log_sf2, raw_noise):
+def composed_log_evidence(model, log_ell, log_sf2, raw_noise, *inducing):
     """The reference: the same evidence as torch operations, differentiated by autograd."""
     import torch
+
+    if inducing:  # the FITC evidence of a SparseMGPR
+        return model._composed_log_evidence(log_ell, log_sf2, raw_noise, *inducing)
 
     from safe_pilco.moments.se import se_ard_kernel
 
@@ -91,6 +100,9 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--no-fit", action="store_true", help="time the evidence only")
+    parser.add_argument(
+        "--inducing", type=int, default=None, help="time SparseMGPR (FITC) with M inducing inputs"
+    )
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "fit.json")
     args = parser.parse_args()
     for name in ("restarts", "maxiter", "repeats", "threads"):
@@ -98,11 +110,14 @@ def main() -> None:
             parser.error(f"--{name}: expected >= 1, got {getattr(args, name)}")
     if min(args.sizes) < 2:
         parser.error(f"--sizes: expected >= 2 transitions, got {args.sizes}")
+    if args.inducing is not None and not 1 <= args.inducing <= min(args.sizes):
+        parser.error(f"--inducing: expected 1 <= M <= min(--sizes), got {args.inducing}")
     import torch
 
     torch.set_num_threads(args.threads)
     torch.optim.LBFGS([torch.zeros(1, requires_grad=True)])  # torch._dynamo's one-time import
-    print(f"GP fit, E=5, D=4, float64, {args.threads} threads")
+    kind = "exact GP" if args.inducing is None else f"FITC, M = {args.inducing}"
+    print(f"GP fit ({kind}), E=5, D=4, float64, {args.threads} threads")
     print(
         f"{'n':>6} {'evidence+grad analytic':>23} {'autograd':>10} {'gain':>6} "
         f"{'grad diff':>10} {'fit s':>8} {'autograd':>8} {'evaluations':>13} "
@@ -110,12 +125,13 @@ def main() -> None:
     )
     rows = []
     for n in args.sizes:
-        model = problem(n)
-        row: dict[str, object] = {"n": n, **time_evidence(model, args.repeats)}
+        model = problem(n, args.inducing)
+        row: dict[str, object] = {"n": n, "inducing": args.inducing}
+        row.update(time_evidence(model, args.repeats))
         fit_cols = ""
         if not args.no_fit:
             for path in ("analytic", "autograd"):
-                fresh = problem(n)  # the same data and starting hyperparameters
+                fresh = problem(n, args.inducing)  # the same data and starting point
                 calls = 0
                 real = (
                     fresh._log_evidence
@@ -154,6 +170,7 @@ def main() -> None:
         "restarts": args.restarts,
         "maxiter": args.maxiter,
         "repeats": args.repeats,
+        "inducing": args.inducing,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))

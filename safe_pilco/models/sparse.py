@@ -34,6 +34,7 @@ from torch import Tensor, nn
 from .._validation import as_tensor, check_exact_dims, check_finite, check_last_dims
 from ..linalg import jittered_cholesky
 from ..moments.se import SETerms, se_ard_kernel
+from .evidence import fitc_log_evidence
 from .mgpr import MGPR
 
 #: Relative diagonal jitter ``jitter · σ²_f`` added to ``K_ZZ`` (inducing inputs may come close).
@@ -136,8 +137,26 @@ class SparseMGPR(MGPR):
     def _log_evidence(
         self, log_ell: Tensor, log_sf2: Tensor, raw_noise: Tensor, Z: Tensor | None = None
     ) -> Tensor:
-        """``(D,)`` FITC log evidence ``log N(y_a | 0, Q_XX + Λ_a)``."""
+        """``(D,)`` FITC log evidence ``log N(y_a | 0, Q_XX + Λ_a)``, differentiated by its
+        analytic gradient (:func:`~safe_pilco.models.evidence.fitc_log_evidence`)."""
         Z = self._inducing if Z is None else Z
+        noise = self.noise_floor + raw_noise.exp()
+        return fitc_log_evidence(
+            self._X,
+            self._Y,
+            Z,
+            log_ell,
+            log_sf2,
+            noise,
+            self.jitter,
+            lambda: self._composed_log_evidence(log_ell, log_sf2, raw_noise, Z),
+        )
+
+    def _composed_log_evidence(
+        self, log_ell: Tensor, log_sf2: Tensor, raw_noise: Tensor, Z: Tensor
+    ) -> Tensor:
+        """The FITC log evidence composed of torch operations (autograd differentiates it):
+        the path when a factorisation needs the jittered fallback, and the tests' reference."""
         _, chol_b, c, lam, quad = self._fitc(log_ell, log_sf2, raw_noise, Z, name="FITC")
         log_det = lam.log().sum(-1) + 2.0 * chol_b.diagonal(dim1=-2, dim2=-1).log().sum(-1)
         fit_term = -0.5 * (quad - c.square().sum(-1))

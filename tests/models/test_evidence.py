@@ -115,3 +115,98 @@ def test_float32_follows_the_inputs():
     assert all(g.dtype == torch.float32 for g in grads)
     want = se_log_evidence(X, Y, log_ell, log_sf2, noise)
     torch.testing.assert_close(value.double(), want.detach(), rtol=1e-4, atol=1e-4)
+
+
+# ------------------------------------------------------------------------------------ FITC
+def _sparse(n: int = 40, M: int = 8, seed: int = 0, jitter: float = 1e-8):
+    from safe_pilco.models.sparse import SparseMGPR
+
+    gen = torch.Generator().manual_seed(seed)
+    X = torch.randn(n, 3, generator=gen, dtype=DT) + 1.5
+    Y = torch.sin(X[:, :2]) + 0.05 * torch.randn(n, 2, generator=gen, dtype=DT)
+    model = SparseMGPR(X, Y, num_inducing=M, jitter=jitter, seed=seed)
+    params = [p.detach().clone() for p in model._raw_parameters()]
+    params[0] += 0.3 * torch.randn(params[0].shape, generator=gen, dtype=DT)
+    params[3] += 0.2 * torch.randn(params[3].shape, generator=gen, dtype=DT)  # Z off the data
+    return model, [p.requires_grad_(True) for p in params]
+
+
+def _dense_fitc(model, log_ell, log_sf2, raw_noise, Z):
+    """log N(y_a | 0, Q_a + Λ_a) with the n x n covariance formed explicitly: the oracle."""
+    X, Y = model.X, model.Y
+    out = []
+    for a in range(Y.shape[1]):
+        ell, sf2 = log_ell[a].exp(), log_sf2[a].exp()
+
+        def k(p, q, ell=ell, sf2=sf2):
+            d = (p[:, None, :] - q[None, :, :]) / ell
+            return sf2 * torch.exp(-0.5 * d.square().sum(-1))
+
+        k_zz = k(Z, Z) + model.jitter * sf2 * torch.eye(Z.shape[0], dtype=DT)
+        k_zx = k(Z, X)
+        Q = k_zx.T @ torch.linalg.solve(k_zz, k_zx)
+        lam = (sf2 - Q.diagonal()).clamp_min(0.0) + model.noise_floor + raw_noise[a].exp()
+        C = Q + torch.diag(lam)
+        y = Y[:, a]
+        out.append(
+            -0.5 * y @ torch.linalg.solve(C, y)
+            - 0.5 * torch.linalg.slogdet(C)[1]
+            - 0.5 * X.shape[0] * math.log(2 * math.pi)
+        )
+    return torch.stack(out)
+
+
+@pytest.mark.parametrize("inducing", ["moved", "training rows"])
+def test_fitc_value_and_gradient_match_autograd_and_the_dense_formula(inducing):
+    """Against autograd through the composed Woodbury form and through the explicit n x n
+    covariance. With inducing inputs on training rows and no jitter, ``σ²_f - Q_ii`` is zero
+    there up to round-off (the clamp cuts 5 of those 16 entries to 0; their derivative is zero
+    either way, since ``σ²_f - Q_ii ≡ 0`` at an inducing input)."""
+    model, params = _sparse(jitter=0.0 if inducing == "training rows" else 1e-8)
+    if inducing == "training rows":
+        with torch.no_grad():
+            params[3].copy_(model.X[:8])
+    weights = torch.tensor([1.0, -0.7], dtype=DT)
+    got = model._log_evidence(*params)
+    for ref_fn, rtol in ((model._composed_log_evidence, 1e-10), (_dense_fitc, 1e-6)):
+        ref = ref_fn(*params) if ref_fn is not _dense_fitc else _dense_fitc(model, *params)
+        torch.testing.assert_close(got, ref, rtol=rtol, atol=rtol)
+        g_got = torch.autograd.grad((got * weights).sum(), params, retain_graph=True)
+        g_ref = torch.autograd.grad((ref * weights).sum(), params)
+        for name, a, b in zip(["log ℓ", "log σ²_f", "noise", "Z"], g_got, g_ref, strict=True):
+            scale = float(b.abs().max())
+            torch.testing.assert_close(a, b, rtol=rtol, atol=rtol * scale, msg=name)
+
+
+def test_fitc_gradcheck_in_float64():
+    model, params = _sparse(n=9, M=3, seed=2)
+    assert torch.autograd.gradcheck(lambda *p: model._log_evidence(*p), tuple(params))
+
+
+def test_fitc_with_a_singular_inducing_kernel_takes_the_composed_jittered_path():
+    """Duplicate inducing inputs without jitter: K_ZZ is singular, the jittered fallback of the
+    composed evidence factorises it (and warns), and autograd differentiates that path."""
+    model, params = _sparse(jitter=0.0)
+    with torch.no_grad():
+        params[3][1].copy_(params[3][0])
+    with pytest.warns(RuntimeWarning, match="K_ZZ: Cholesky needed a diagonal jitter"):
+        got = model._log_evidence(*params)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        ref = model._composed_log_evidence(*params)
+        g_got = torch.autograd.grad(got.sum(), params)
+        g_ref = torch.autograd.grad(ref.sum(), params)
+    torch.testing.assert_close(got, ref, rtol=0, atol=0)
+    for a, b in zip(g_got, g_ref, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_fitc_gradients_with_respect_to_the_data_are_refused():
+    from safe_pilco.models.evidence import fitc_log_evidence
+
+    model, params = _sparse()
+    X = model.X.detach().clone().requires_grad_(True)
+    noise = model.noise_floor + params[2].exp()
+    value = fitc_log_evidence(X, model.Y, params[3], params[0], params[1], noise, 1e-8, None)
+    with pytest.raises(RuntimeError, match="with respect to X and Y are not implemented"):
+        value.sum().backward()
