@@ -58,7 +58,7 @@ def composed_log_evidence(model, log_ell, log_sf2, raw_noise, *inducing):
     n = model.num_data
     noise = model.noise_floor + raw_noise.exp()
     K = se_ard_kernel(model.X, model.X, (-log_ell).exp(), log_sf2)
-    K = K + noise[:, None, None] * torch.eye(n, dtype=K.dtype)
+    K = K + noise[..., None, None] * torch.eye(n, dtype=K.dtype)
     chol = torch.linalg.cholesky(K)
     alpha = torch.cholesky_solve(model.Y.T[..., None], chol).squeeze(-1)
     log_det = chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)

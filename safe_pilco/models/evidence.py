@@ -48,15 +48,16 @@ def se_log_evidence(
     Args:
         X: ``(n, E)`` training inputs (not differentiated).
         Y: ``(n, D)`` training targets (not differentiated).
-        log_lengthscales: ``(D, E)`` ``log ℓ``.
-        log_signal_variance: ``(D,)`` ``log σ²_f``.
-        noise_variance: ``(D,)`` ``σ²`` (positive).
+        log_lengthscales: ``(..., D, E)`` ``log ℓ``; leading dims hold several settings (e.g.
+            the restarts of a fit), evaluated in one batched pass.
+        log_signal_variance: ``(..., D)`` ``log σ²_f``.
+        noise_variance: ``(..., D)`` ``σ²`` (positive).
         name: what the kernel matrices are called in the warning or :class:`NumericalError` of
             :func:`~safe_pilco.linalg.jittered_cholesky`, which factorises them when the plain
             Cholesky fails (the gradient then includes the jitter's dependence on the diagonal).
 
     Returns:
-        ``(D,)`` log evidence per output.
+        ``(..., D)`` log evidence per output.
     """
     return _SELogEvidence.apply(X, Y, log_lengthscales, log_signal_variance, noise_variance, name)
 
@@ -75,7 +76,7 @@ class _SELogEvidence(torch.autograd.Function):
         n = X.shape[0]
         inv_ell = (-log_ell).exp()
         k_f = se_ard_kernel(X, X, inv_ell, log_sf2)  # (D, n, n)
-        K = k_f + noise[:, None, None] * torch.eye(n, dtype=k_f.dtype, device=k_f.device)
+        K = k_f + noise[..., None, None] * torch.eye(n, dtype=k_f.dtype, device=k_f.device)
         chol, info = torch.linalg.cholesky_ex(K)
         jitter = 0.0
         if bool((info > 0).any()):
@@ -99,7 +100,7 @@ class _SELogEvidence(torch.autograd.Function):
         X, chol, alpha, k_f, inv_ell, noise = ctx.saved_tensors
         # W = ½ g (α αᵀ - K⁻¹), with the incoming gradient g of each output folded in
         W = torch.cholesky_inverse(chol)
-        W.neg_().add_(alpha[..., :, None] * alpha[..., None, :]).mul_(0.5 * grad[:, None, None])
+        W.neg_().add_(alpha[..., :, None] * alpha[..., None, :]).mul_(0.5 * grad[..., None, None])
         trace = W.diagonal(dim1=-2, dim2=-1).sum(-1)  # (D,)
         M = W.mul_(k_f)  # W ∘ K_f, in place: W is not needed any more
         g_log_sf2 = M.sum((-2, -1))

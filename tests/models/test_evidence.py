@@ -210,3 +210,22 @@ def test_fitc_gradients_with_respect_to_the_data_are_refused():
     value = fitc_log_evidence(X, model.Y, params[3], params[0], params[1], noise, 1e-8, None)
     with pytest.raises(RuntimeError, match="with respect to X and Y are not implemented"):
         value.sum().backward()
+
+
+def test_leading_dims_batch_several_settings_exactly():
+    """Hyperparameters with a leading dim (e.g. restarts) give what each setting gives alone."""
+    X, Y, _, _, _ = _problem(n=25, E=3, D=2, seed=5)
+    gen = torch.Generator().manual_seed(6)
+    log_ell = (0.3 * torch.randn(4, 2, 3, generator=gen, dtype=DT)).requires_grad_(True)
+    log_sf2 = (0.2 * torch.randn(4, 2, generator=gen, dtype=DT)).requires_grad_(True)
+    noise = (0.05 + 0.1 * torch.rand(4, 2, generator=gen, dtype=DT)).requires_grad_(True)
+    weights = torch.randn(4, 2, generator=gen, dtype=DT)
+    value = se_log_evidence(X, Y, log_ell, log_sf2, noise)
+    assert value.shape == (4, 2)
+    grads = torch.autograd.grad((value * weights).sum(), [log_ell, log_sf2, noise])
+    for r in range(4):
+        alone = se_log_evidence(X, Y, log_ell[r], log_sf2[r], noise[r])
+        torch.testing.assert_close(value[r], alone, rtol=1e-13, atol=1e-13)
+        own = torch.autograd.grad((alone * weights[r]).sum(), [log_ell, log_sf2, noise])
+        for g, o in zip(grads, own, strict=True):
+            torch.testing.assert_close(g[r], o[r], rtol=1e-12, atol=1e-13)
