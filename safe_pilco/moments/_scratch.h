@@ -53,6 +53,16 @@ class TensorPool {
   static constexpr int64_t kBudgetBytes = int64_t(64) << 20;
 
   void rewind() { cursor_ = 0; }
+  int64_t held_bytes() const { return held_bytes_; }
+  // Drop every slot (a tensor still used elsewhere lives on with its other owners); returns the
+  // bytes the slots held.
+  int64_t release() {
+    const int64_t held = held_bytes_;
+    slots_.clear();
+    cursor_ = 0;
+    held_bytes_ = 0;
+    return held;
+  }
   at::Tensor empty(at::IntArrayRef sizes, const at::TensorOptions& opts) {
     const size_t i = cursor_++;
     if (i < slots_.size()) {

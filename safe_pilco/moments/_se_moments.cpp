@@ -1384,6 +1384,23 @@ struct RolloutState {
   bool latent = false;
 };
 
+// This thread's tensor pools of the rollout's forward and of its backward (the backward's
+// tensors live until the next backward), and their release.
+TensorPool& rollout_forward_pool() {
+  thread_local TensorPool pool;
+  return pool;
+}
+TensorPool& rollout_backward_pool() {
+  thread_local TensorPool pool;
+  return pool;
+}
+int64_t rollout_pool_bytes() {
+  return rollout_forward_pool().held_bytes() + rollout_backward_pool().held_bytes();
+}
+int64_t release_rollout_pools() {
+  return rollout_forward_pool().release() + rollout_backward_pool().release();
+}
+
 // angles, pol, mod: the state features (StepFeatures); an empty pol or mod stands for all of phi.
 std::tuple<at::Tensor, at::Tensor, at::Tensor, std::shared_ptr<RolloutState>> pilco_rollout_forward(
     const at::Tensor& mean, const at::Tensor& cov, const at::Tensor& cX, const at::Tensor& cil,
@@ -1405,8 +1422,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, std::shared_ptr<RolloutState>> pi
   const StepFeatures feat(D, state->angles, state->pol, state->mod);
   // The steps' tensors come from this thread's pool: the previous rollout's, where its graph
   // has been freed (see TensorPool).
-  thread_local TensorPool pool;
-  const ActivePool active(pool);
+  const ActivePool active(rollout_forward_pool());
   std::vector<at::Tensor> means{mean}, covs{cov}, bads;
   at::Tensor m = mean, S = cov;
   for (int64_t t = 0; t < horizon; ++t) {
@@ -1444,8 +1460,7 @@ std::vector<at::Tensor> pilco_rollout_backward(
   const StepFeatures feat(state->means[0].size(1), state->angles, state->pol, state->mod);
   at::Tensor g_m = g_means.select(1, T).contiguous(), g_S = g_covs.select(1, T).contiguous();
   std::vector<at::Tensor> total(8);
-  thread_local TensorPool pool;  // the backward's own (its tensors live until the next backward)
-  const ActivePool active(pool);
+  const ActivePool active(rollout_backward_pool());
   for (int64_t t = T - 1; t >= 0; --t) {
     auto g = pilco_step_backward(state->means[t], state->covs[t], cX, cil, clsf, cbeta, amp,
                                  squash, gX, gil, glsf, gbeta, feat, state->latent,
@@ -1473,6 +1488,10 @@ void register_se_moments(pybind11::module& m) {
         pybind11::call_guard<pybind11::gil_scoped_release>());
   m.def("se_moments_backward", &se_moments_backward, "SE moment matching, backward",
         pybind11::call_guard<pybind11::gil_scoped_release>());
+  m.def("rollout_pool_bytes", &rollout_pool_bytes,
+        "Bytes the calling thread's rollout tensor pools hold between rollouts");
+  m.def("release_rollout_pools", &release_rollout_pools,
+        "Free the calling thread's rollout tensor pools; returns the bytes they held");
   m.def("pilco_rollout_forward", &pilco_rollout_forward, "T PILCO propagation steps, forward",
         pybind11::call_guard<pybind11::gil_scoped_release>());
   m.def("pilco_rollout_backward", &pilco_rollout_backward,

@@ -296,6 +296,21 @@ def set_kernel_isa(request: str) -> str:
         raise ValueError(str(exc).splitlines()[0]) from None
 
 
+def pool_bytes() -> int:
+    """Bytes the fused rollout keeps allocated between calls on this thread (its tensor pools,
+    at most 64 MiB each for the forward and the backward); 0 when the kernel is not loaded."""
+    module = _module if _loaded else None
+    return 0 if module is None else int(module.rollout_pool_bytes())
+
+
+def release_pools() -> int:
+    """Free the tensors the fused rollout keeps between calls on this thread (its tensor pools;
+    the next rollout allocates afresh); returns the bytes released, 0 when the kernel is not
+    loaded. Results are unchanged."""
+    module = _module if _loaded else None
+    return 0 if module is None else int(module.release_rollout_pools())
+
+
 def fused_available() -> bool:
     """Whether the fused kernel is (or can be built and) loaded; triggers the build."""
     return load_fused() is not None

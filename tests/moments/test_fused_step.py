@@ -364,6 +364,32 @@ def test_interleaved_rollouts_keep_their_own_tensors():
             assert torch.equal(g, w)
 
 
+def test_released_pools_are_reallocated_with_the_same_results(kernel):
+    """``fused.release_pools()`` frees what the rollout keeps between calls on this thread; the
+    next rollout allocates afresh and gives the same value and gradient."""
+    from safe_pilco.moments import fused
+
+    pilco, ctrl = _problem(seed=2)
+    params = list(ctrl.parameters())
+
+    def run():
+        J = pilco.expected_cost()
+        return J.detach().clone(), [g.clone() for g in torch.autograd.grad(J, params)]
+
+    with _counting_rollouts() as calls:
+        want = run()
+        held = fused.pool_bytes()
+        assert held > 0
+        assert fused.release_pools() == held
+        assert fused.pool_bytes() == 0 and fused.release_pools() == 0
+        got = run()
+    assert calls["n"] == 2
+    assert torch.equal(got[0], want[0])
+    for g, w in zip(got[1], want[1], strict=True):
+        assert torch.equal(g, w)
+    assert fused.pool_bytes() == held  # the same tensors again
+
+
 def test_rollout_float32_close_to_float64():
     pilco, ctrl = _problem(n=30)
     want = pilco.expected_cost().detach()
