@@ -29,8 +29,27 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from .._validation import check_exact_dims, check_last_dims
 from ..linalg import jittered_cholesky
 from ..moments.se import se_ard_kernel
+
+
+def _check_shapes(
+    X: Tensor, Y: Tensor, log_ell: Tensor, log_sf2: Tensor, noise: Tensor, Z: Tensor | None = None
+) -> None:
+    """The shape contract of the evidence functions: ``ValueError`` naming the argument."""
+    check_exact_dims(X, "X", (None, None), "(n, E)")
+    n, E = X.shape
+    check_exact_dims(Y, "Y", (n, None), f"(n = {n}, D)")
+    D = Y.shape[1]
+    check_last_dims(log_ell, "log_lengthscales", (D, E), f"(..., D = {D}, E = {E})")
+    batch = log_ell.shape[:-2]
+    check_exact_dims(
+        log_sf2, "log_signal_variance", (*batch, D), f"({', '.join(map(str, (*batch, D)))})"
+    )
+    check_exact_dims(noise, "noise_variance", (*batch, D), f"({', '.join(map(str, (*batch, D)))})")
+    if Z is not None:
+        check_exact_dims(Z, "Z", (None, E), f"(M, E = {E})")
 
 
 def se_log_evidence(
@@ -59,6 +78,7 @@ def se_log_evidence(
     Returns:
         ``(..., D)`` log evidence per output.
     """
+    _check_shapes(X, Y, log_lengthscales, log_signal_variance, noise_variance)
     return _SELogEvidence.apply(X, Y, log_lengthscales, log_signal_variance, noise_variance, name)
 
 
@@ -162,6 +182,12 @@ def fitc_log_evidence(
     Returns:
         ``(D,)`` log evidence per output.
     """
+    if log_lengthscales.dim() != 2:
+        raise ValueError(
+            f"log_lengthscales: expected shape (D, E) (one setting), got "
+            f"{tuple(log_lengthscales.shape)}"
+        )
+    _check_shapes(X, Y, log_lengthscales, log_signal_variance, noise_variance, Z)
     try:
         return _FITCLogEvidence.apply(
             X, Y, Z, log_lengthscales, log_signal_variance, noise_variance, jitter

@@ -229,3 +229,23 @@ def test_leading_dims_batch_several_settings_exactly():
         own = torch.autograd.grad((alone * weights[r]).sum(), [log_ell, log_sf2, noise])
         for g, o in zip(grads, own, strict=True):
             torch.testing.assert_close(g[r], o[r], rtol=1e-12, atol=1e-13)
+
+
+def test_bad_shapes_are_named():
+    X, Y, log_ell, log_sf2, noise = _problem(n=10, E=3, D=2)
+    cases = [
+        ((X[:, 0], Y, log_ell, log_sf2, noise), r"X: expected shape \(n, E\), got \(10,\)"),
+        ((X, Y[:9], log_ell, log_sf2, noise), r"Y: expected shape \(n = 10, D\).*got \(9, 2\)"),
+        ((X, Y, log_ell[:, :2], log_sf2, noise), r"log_lengthscales: expected shape"),
+        ((X, Y, log_ell, log_sf2[:1], noise), r"log_signal_variance: expected shape \(2\)"),
+        ((X, Y, log_ell, log_sf2, noise[None]), r"noise_variance: expected shape \(2\), got \(1, 2\)"),
+    ]
+    for args, message in cases:
+        with pytest.raises(ValueError, match=message):
+            se_log_evidence(*args)
+    from safe_pilco.models.evidence import fitc_log_evidence
+
+    with pytest.raises(ValueError, match=r"Z: expected shape \(M, E = 3\).*got \(4, 2\)"):
+        fitc_log_evidence(X, Y, X[:4, :2], log_ell, log_sf2, noise, 1e-8, None)
+    with pytest.raises(ValueError, match=r"log_lengthscales: expected shape \(D, E\) \(one"):
+        fitc_log_evidence(X, Y, X[:4], log_ell[None], log_sf2, noise, 1e-8, None)
