@@ -440,20 +440,20 @@ class PILCO:
                     for name, value in zip(names, run.point, strict=True):
                         getattr(batch, name)[r].copy_(value)
             states = [batch.select(r) for r in range(restarts)]
-            runs, propagations = search.runs, search.calls
+            runs = search.runs
         else:
             states, runs = [], []
+            evaluate = self._single_evaluator(objective)
             for r in range(restarts):
                 if r > 0:
                     single.randomize(gen)
                 begin = [getattr(single, name).detach() for name in names]
-                run = lockstep_lbfgs([begin], self._single_evaluator(objective), **options).runs[0]
+                run = lockstep_lbfgs([begin], evaluate, **options).runs[0]
                 with torch.no_grad():
                     for name, value in zip(names, run.point, strict=True):
                         getattr(single, name).copy_(value)
                 states.append(copy.deepcopy(single.state_dict()))
                 runs.append(run)
-            propagations = sum(run.evaluations for run in runs)
         costs = [run.value for run in runs]
         messages = [
             f"restart {r}: {run.problem} (rolled back to the last finite parameters)"
@@ -469,16 +469,17 @@ class PILCO:
                 "PILCO.optimize_policy: every restart failed: " + "; ".join(messages)
             )
         evaluations = sum(run.evaluations for run in runs)
+        propagations = search.calls if batched and restarts > 1 else evaluations
         return self._keep(states[best], best, costs, (evaluations, propagations), start, messages)
 
     def _single_evaluator(self, objective: Callable[[], Tensor] | None) -> Evaluator:
         """:data:`~safe_pilco.lockstep.Evaluator` of one restart on the (unbatched) controller:
         the point is written into its parameters."""
+        params = [getattr(self.controller, name) for name in _trainable_names(self.controller)]
 
         def evaluate(
             indices: list[int], points: list[list[Tensor]], with_grad: bool
         ) -> list[Evaluation]:
-            params = [getattr(self.controller, name) for name in _trainable_names(self.controller)]
             with torch.no_grad():
                 for p, value in zip(params, points[0], strict=True):
                     p.copy_(value)

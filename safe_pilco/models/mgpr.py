@@ -402,6 +402,24 @@ class MGPR(nn.Module):
         defaults[2] = (defaults[2].exp() - self.noise_floor).clamp_min(1e-300).log()
         current = [p.detach().clone() for p in self._raw_parameters()]
         candidates, objectives, messages = [], [], []
+
+        def penalised(params: Sequence[Tensor]) -> Tensor:
+            obj = -self._log_evidence(*params)
+            return obj + self._curb(*params[:3], log_x_std) if curb else obj
+
+        def evaluate(
+            indices: list[int], points: list[list[Tensor]], with_grad: bool
+        ) -> list[Evaluation]:
+            params = [t.detach().clone().requires_grad_(with_grad) for t in points[0]]
+            try:
+                total = penalised(params).sum()
+            except NumericalError:
+                return [None]  # e.g. a trial point whose kernel matrix is not PD
+            if not (with_grad and bool(torch.isfinite(total))):
+                return [(total.detach(), None)]
+            return [(total.detach(), list(torch.autograd.grad(total, params)))]
+
+        options = {**_FIT_LBFGS, "max_iter": maxiter}
         for r in range(restarts):
             if r == 0:
                 init = current
@@ -410,32 +428,14 @@ class MGPR(nn.Module):
                     d + 0.5 * torch.randn(d.shape, generator=gen, dtype=d.dtype).to(d)
                     for d in defaults
                 ] + self._restart_extra_parameters(gen)
-
-            def objective(params: Sequence[Tensor]) -> Tensor:
-                obj = -self._log_evidence(*params)
-                return obj + self._curb(*params[:3], log_x_std) if curb else obj
-
-            def evaluate(
-                indices: list[int], points: list[list[Tensor]], with_grad: bool
-            ) -> list[Evaluation]:
-                params = [t.detach().clone().requires_grad_(with_grad) for t in points[0]]
-                try:
-                    total = objective(params).sum()
-                except NumericalError:
-                    return [None]  # e.g. a trial point whose kernel matrix is not PD
-                if not (with_grad and bool(torch.isfinite(total))):
-                    return [(total.detach(), None)]
-                return [(total.detach(), list(torch.autograd.grad(total, params)))]
-
             point = [t.detach().clone() for t in init]
             try:
-                options = {**_FIT_LBFGS, "max_iter": maxiter}
                 (run,) = lockstep_lbfgs([init], evaluate, **options).runs
                 point = run.point
                 if run.rolled_back:
                     messages.append(f"restart {r}: rolled back to the last finite point")
                 with torch.no_grad():
-                    obj = objective(point)
+                    obj = penalised(point)
             except (NumericalError, RuntimeError) as exc:
                 messages.append(f"restart {r} failed: {exc}")
                 obj = torch.full((self.output_dim,), math.inf, dtype=X.dtype, device=X.device)
