@@ -238,7 +238,10 @@ def test_bad_shapes_are_named():
         ((X, Y[:9], log_ell, log_sf2, noise), r"Y: expected shape \(n = 10, D\).*got \(9, 2\)"),
         ((X, Y, log_ell[:, :2], log_sf2, noise), r"log_lengthscales: expected shape"),
         ((X, Y, log_ell, log_sf2[:1], noise), r"log_signal_variance: expected shape \(2\)"),
-        ((X, Y, log_ell, log_sf2, noise[None]), r"noise_variance: expected shape \(2\), got \(1, 2\)"),
+        (
+            (X, Y, log_ell, log_sf2, noise[None]),
+            r"noise_variance: expected shape \(2\), got \(1, 2\)",
+        ),
     ]
     for args, message in cases:
         with pytest.raises(ValueError, match=message):
