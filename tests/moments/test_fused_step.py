@@ -376,6 +376,7 @@ def test_released_pools_are_reallocated_with_the_same_results(kernel):
         J = pilco.expected_cost()
         return J.detach().clone(), [g.clone() for g in torch.autograd.grad(J, params)]
 
+    fused.release_pools()  # earlier rollouts on this thread may have left larger pools
     with _counting_rollouts() as calls:
         want = run()
         held = fused.pool_bytes()
