@@ -11,7 +11,9 @@ exact GP with n transitions). Two measurements per restart count R:
   restart-evaluations, the best expected cost and the largest relative gap between the two
   modes' final restart costs.
 
-Throughput is restart-evaluations per second.
+Throughput is restart-evaluations per second. With two or more restart counts, the script also
+prints the batch's marginal cost per added restart, ``(batched(R2) - batched(R1)) / (R2 - R1)``,
+and the gain no batch size can pass at that cost: one sequential evaluation divided by it.
 
     python benchmarks/bench_restarts.py [--n 300] [--restarts 4] [--maxiter 20] [--threads 2]
         [--out FILE]
@@ -23,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import itertools
 import json
 import platform
 import time
@@ -161,6 +164,27 @@ def main() -> None:
                 "search_restart_cost_max_rel_gap": cost_gap,
             }
         )
+    marginal = []
+    for lo, hi in itertools.pairwise(rows):
+        per_restart = (hi["eval_batched_s"] - lo["eval_batched_s"]) / (
+            hi["restarts"] - lo["restarts"]
+        )
+        single = hi["eval_sequential_s"] / hi["restarts"]
+        bound = single / per_restart if per_restart > 0 else float("inf")
+        marginal.append(
+            {
+                "from": lo["restarts"],
+                "to": hi["restarts"],
+                "batched_s_per_added_restart": per_restart,
+                "sequential_s_per_restart": single,
+                "gain_bound": bound,
+            }
+        )
+        print(
+            f"R {lo['restarts']} -> {hi['restarts']}: the batch costs {per_restart:.4f} s per added "
+            f"restart against {single:.4f} s for one sequential evaluation (no batch gains more "
+            f"than {bound:.2f}x at that cost)"
+        )
     meta = {
         "torch": torch.__version__,
         "python": platform.python_version(),
@@ -171,7 +195,7 @@ def main() -> None:
         "maxiter": args.maxiter,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
+    args.out.write_text(json.dumps({"meta": meta, "rows": rows, "marginal": marginal}, indent=2))
     print(f"wrote {args.out}")
 
 

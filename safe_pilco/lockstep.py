@@ -10,9 +10,9 @@ shared: whenever every unfinished problem waits for an objective value, one call
 computes them all, e.g. in one batched propagation of ``len(indices)`` controllers. Problems
 finish at different times; later calls carry only the unfinished ones.
 
-The optimisers run in worker threads that block while ``evaluate`` runs in the calling thread,
-so ``evaluate`` may build and differentiate autograd graphs as usual. One problem runs in the
-calling thread without workers.
+The optimisers run in worker threads that take turns with the calling thread, one running at a
+time: ``evaluate`` runs in the calling thread while every worker waits, so it may build and
+differentiate autograd graphs as usual. One problem runs in the calling thread without workers.
 
 Numerical trouble is handled per problem. An evaluation that is ``None`` (the caller could not
 evaluate that point), non-finite, or has a non-finite gradient is reported to that problem's
@@ -171,20 +171,37 @@ def _run_alone(problem: _Problem, evaluate: Evaluator) -> int:
     return problem.evaluations
 
 
-class _Rendezvous:
-    """Shared state of the workers and the evaluating thread, guarded by ``cond``."""
+class _Baton:
+    """Turn-taking of the workers and the evaluating thread.
+
+    Exactly one of them runs at a time: the one holding the baton. The evaluating thread hands
+    it to the first worker of a round; each worker runs its L-BFGS until it needs its next value
+    (or finishes) and hands it on to the next worker of the round, the last one back to the
+    evaluating thread. So the workers never contend for the GIL: waking them all at once made
+    each of their small torch operations a thread switch (about 1-5 ms per round of four).
+    Everything here is read and written only by the baton's holder (the semaphores order it).
+    """
 
     def __init__(self, count: int) -> None:
-        self.cond = threading.Condition()
+        self.turn = [threading.Semaphore(0) for _ in range(count)]
+        self.home = threading.Semaphore(0)  # the evaluating thread's turn
+        self.queue: deque[int] = deque()  # the round's workers still to run
         self.waiting: dict[int, list[Tensor]] = {}
         self.answers: dict[int, Evaluation] = {}
         self.running = set(range(count))
         self.stop = False
         self.failure: BaseException | None = None
 
+    def pass_on(self) -> None:
+        """Hand the baton to the round's next worker, or back to the evaluating thread."""
+        if self.queue and not self.stop:
+            self.turn[self.queue.popleft()].release()
+        else:
+            self.home.release()
+
 
 def _run_in_lockstep(problems: list[_Problem], evaluate: Evaluator) -> int:
-    meet = _Rendezvous(len(problems))
+    baton = _Baton(len(problems))
 
     def closure_of(r: int) -> Callable[[], Tensor]:
         problem = problems[r]
@@ -192,31 +209,27 @@ def _run_in_lockstep(problems: list[_Problem], evaluate: Evaluator) -> int:
         def closure() -> Tensor:
             problem.evaluations += 1
             problem.optimizer.zero_grad()
-            with meet.cond:
-                meet.waiting[r] = problem.point()
-                meet.cond.notify_all()
-                meet.cond.wait_for(lambda: r in meet.answers or meet.stop)
-                if r not in meet.answers:
-                    raise _Stopped
-                evaluation = meet.answers.pop(r)
-            return problem.absorb(evaluation)
+            baton.waiting[r] = problem.point()
+            baton.pass_on()
+            baton.turn[r].acquire()
+            if baton.stop:
+                raise _Stopped
+            return problem.absorb(baton.answers.pop(r))
 
         return closure
 
     def work(r: int) -> None:
+        baton.turn[r].acquire()
         try:
-            problems[r].optimizer.step(closure_of(r))
+            if not baton.stop:
+                problems[r].optimizer.step(closure_of(r))
         except _Stopped:
-            pass
-        except BaseException as exc:  # handed to the calling thread, which re-raises it
-            with meet.cond:
-                if meet.failure is None:
-                    meet.failure = exc
-                meet.stop = True
-        finally:
-            with meet.cond:
-                meet.running.discard(r)
-                meet.cond.notify_all()
+            return
+        except BaseException as exc:  # handed to the evaluating thread, which re-raises it
+            baton.failure = exc
+            baton.stop = True
+        baton.running.discard(r)
+        baton.pass_on()
 
     workers = [
         threading.Thread(target=work, args=(r,), name=f"lockstep-lbfgs-{r}", daemon=True)
@@ -226,28 +239,28 @@ def _run_in_lockstep(problems: list[_Problem], evaluate: Evaluator) -> int:
         worker.start()
     calls = 0
     try:
+        baton.queue.extend(range(len(problems)))
         while True:
-            with meet.cond:
-                meet.cond.wait_for(lambda: meet.stop or len(meet.waiting) == len(meet.running))
-                if meet.stop or not meet.running:
-                    break
-                indices = sorted(meet.waiting)
-                points = [meet.waiting.pop(r) for r in indices]
+            baton.pass_on()
+            baton.home.acquire()
+            if baton.stop or not baton.running:
+                break
+            indices = sorted(baton.waiting)
+            points = [baton.waiting.pop(r) for r in indices]
             outs = _checked(evaluate(indices, points, True), len(indices))
             calls += 1
-            with meet.cond:
-                meet.answers.update(zip(indices, outs, strict=True))
-                meet.cond.notify_all()
-    except BaseException:
-        with meet.cond:
-            meet.stop = True
-            meet.cond.notify_all()
-        raise
+            baton.answers.update(zip(indices, outs, strict=True))
+            baton.queue.extend(indices)
     finally:
+        # every live worker waits for its turn now: wake them all to stop (a no-op for the
+        # workers that finished)
+        baton.stop = True
+        for turn in baton.turn:
+            turn.release()
         for worker in workers:
             worker.join()
-    if meet.failure is not None:
-        raise meet.failure
+    if baton.failure is not None:
+        raise baton.failure
     return calls
 
 
