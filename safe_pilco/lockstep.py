@@ -178,7 +178,7 @@ class _Baton:
     it to the first worker of a round; each worker runs its L-BFGS until it needs its next value
     (or finishes) and hands it on to the next worker of the round, the last one back to the
     evaluating thread. So the workers never contend for the GIL: waking them all at once made
-    each of their small torch operations a thread switch (about 1-5 ms per round of four).
+    each of their small torch operations a thread switch (1-4 ms per round of four, measured).
     Everything here is read and written only by the baton's holder (the semaphores order it).
     """
 
