@@ -311,6 +311,17 @@ def release_pools() -> int:
     return 0 if module is None else int(module.release_rollout_pools())
 
 
+def is_built() -> bool:
+    """Whether :func:`load_fused` needs no compilation: the kernel is loaded already, disabled
+    (``SAFE_PILCO_NO_FUSED``), or its library for this source, torch, Python and environment is in
+    the build folder. Builds nothing and imports no kernel."""
+    if _loaded or _disabled():
+        return True
+    name = _extension_name(compile_flags())
+    folder = _build_directory(name)
+    return any((folder / f"{name}{suffix}").is_file() for suffix in (".so", ".pyd"))
+
+
 def fused_available() -> bool:
     """Whether the fused kernel is (or can be built and) loaded; triggers the build."""
     return load_fused() is not None

@@ -483,6 +483,29 @@ def test_env_var_disables_fused_kernel_in_subprocess(tmp_path):
     assert not any(tmp_path.iterdir())  # nothing was built
 
 
+def test_is_built_tells_whether_loading_would_compile(kernel, tmp_path):
+    """``is_built()`` is true once the kernel is loaded, and in a fresh process whose build folder
+    holds this build; false for an empty build folder (where it builds nothing); true when the
+    kernel is disabled."""
+    assert fused.is_built()
+    script = "from safe_pilco.moments import fused; print('BUILT:', fused.is_built())"
+
+    def fresh(**env_changes: str) -> str:
+        env = {k: v for k, v in os.environ.items() if k != fused.ENV_DISABLE}
+        env.update(env_changes)
+        done = subprocess.run(
+            [sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=120
+        )
+        assert done.returncode == 0, done.stderr
+        return done.stdout
+
+    assert "BUILT: True" in fresh()  # the build this test session loaded
+    empty = tmp_path / "empty"
+    assert "BUILT: False" in fresh(**{fused.ENV_BUILD_DIR: str(empty)})
+    assert not any(p.is_file() for p in empty.rglob("*"))  # nothing was built there
+    assert "BUILT: True" in fresh(**{fused.ENV_BUILD_DIR: str(empty), fused.ENV_DISABLE: "1"})
+
+
 def test_kernel_isa_auto_follows_the_cpu_and_can_be_switched(kernel):
     """``auto`` takes AVX-512 exactly where torch detects it; ``default`` is the build's own
     pass; a bad request names the argument; both passes agree to rounding."""
