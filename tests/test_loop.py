@@ -332,6 +332,24 @@ def test_nan_objective_during_the_loop_is_rolled_back_and_reported(
     assert np.isfinite(float(rows[-1]["predicted_cost"]))
 
 
+def _run_recording_searches(
+    run_dir: Path, monkeypatch: pytest.MonkeyPatch, events: list[str]
+) -> list[str]:
+    """Run the tiny experiment (one learned episode), appending "search" to ``events`` at each
+    policy search; returns the progress messages."""
+    real_search = PILCO.optimize_policy
+
+    def search(self, *args, **kwargs):
+        events.append("search")
+        return real_search(self, *args, **kwargs)
+
+    monkeypatch.setattr(PILCO, "optimize_policy", search)
+    messages: list[str] = []
+    config = load_experiment("mountain-car", [*TINY, "iterations=1"])
+    run_experiment(config, run_dir, progress=messages.append)
+    return messages
+
+
 @pytest.mark.parametrize("available", [True, False])
 def test_a_kernel_build_is_announced_before_the_first_policy_search(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, available: bool
@@ -345,16 +363,7 @@ def test_a_kernel_build_is_announced_before_the_first_policy_search(
     monkeypatch.setattr(fused, "fused_available", lambda: events.append("load") or available)
     monkeypatch.setattr(fused, "build_seconds", lambda: 123.4)
     monkeypatch.setattr(fused, "unavailable_reason", lambda: "build failed: no compiler")
-    real_search = PILCO.optimize_policy
-
-    def search(self, *args, **kwargs):
-        events.append("search")
-        return real_search(self, *args, **kwargs)
-
-    monkeypatch.setattr(PILCO, "optimize_policy", search)
-    messages: list[str] = []
-    config = load_experiment("mountain-car", [*TINY, "iterations=1"])
-    run_experiment(config, tmp_path / "run", progress=messages.append)
+    messages = _run_recording_searches(tmp_path / "run", monkeypatch, events)
     # loaded before the first search (the propagation itself asks fused_available() again later)
     assert events[0] == "load" and "search" in events
     building = [m for m in messages if m.startswith("building the fused C++ kernel")]
@@ -383,15 +392,6 @@ def test_a_built_kernel_is_loaded_silently_before_the_first_policy_search(
     real_load = fused.load_fused
     monkeypatch.setattr(fused, "is_built", lambda: True)
     monkeypatch.setattr(fused, "load_fused", lambda: events.append("load") or real_load())
-    real_search = PILCO.optimize_policy
-
-    def search(self, *args, **kwargs):
-        events.append("search")
-        return real_search(self, *args, **kwargs)
-
-    monkeypatch.setattr(PILCO, "optimize_policy", search)
-    messages: list[str] = []
-    config = load_experiment("mountain-car", [*TINY, "iterations=1"])
-    run_experiment(config, tmp_path / "run", progress=messages.append)
+    messages = _run_recording_searches(tmp_path / "run", monkeypatch, events)
     assert events[:2] == ["load", "search"]  # loaded before the first search
     assert not any("fused" in m for m in messages)
