@@ -16,6 +16,7 @@ from torch import Tensor
 from .controllers import RBFController
 from .costs import SaturatingCost
 from .models import MGPR
+from .moments import fused
 from .pilco import PILCO
 
 #: Toy system: a point mass on a line with viscous friction, state (position m, velocity m/s),
@@ -94,6 +95,8 @@ def run_demo(
     )
     model = MGPR(torch.cat(inputs), torch.cat(targets))
     pilco = PILCO(model, controller, cost, horizon, m0, S0)
+    if iterations > 0:
+        fused.load_announced(say)  # before the first policy search
     for it in range(iterations):
         t0 = time.perf_counter()
         fit = pilco.optimize_models(restarts=2, seed=seed + it)

@@ -26,6 +26,7 @@ from .experiments import ConfigError, to_toml, validate
 from .features import StateFeatures, select
 from .filters import FilteredPolicy, filter_from_config
 from .models import MGPR, SparseMGPR
+from .moments import fused
 from .mpc import mpc_from_config
 from .pilco import PILCO
 from .risk import RiskEstimator
@@ -349,7 +350,7 @@ class LearningLoop:
         if start:
             self.say(f"resuming {self.run.root} after {start} of {self.total_episodes} episodes")
         if max(start, self.config["random_rollouts"]) < self.total_episodes:
-            self._prepare_kernel()
+            fused.load_announced(self.say)  # before the first policy search
         for index in range(start, self.total_episodes):
             if index < self.config["random_rollouts"]:
                 self._random_episode(index)
@@ -357,27 +358,6 @@ class LearningLoop:
                 self._learned_episode(index)
         self.env.close()
         return self.rows
-
-    def _prepare_kernel(self) -> None:
-        """Load (and on first use build) the fused C++ kernel before the first policy search,
-        saying so when it has to be compiled, so that the wait is explained and not counted in
-        that search's time."""
-        from .moments import fused
-
-        if fused.is_built():
-            fused.load_fused()
-            return
-        self.say(
-            "building the fused C++ kernel (first use with this source, torch and Python: a few "
-            "minutes; cached afterwards)"
-        )
-        if fused.fused_available():
-            self.say(f"fused kernel built in {fused.build_seconds():.0f} s")
-        else:
-            self.say(
-                f"fused kernel unavailable ({fused.unavailable_reason()}); "
-                "using the pure-torch path"
-            )
 
     def _episode_row(self, index: int, kind: str, episode: Episode, **extra: Any) -> dict[str, Any]:
         states = torch.as_tensor(episode.states[1:], dtype=torch.float64)

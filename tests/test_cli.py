@@ -45,6 +45,35 @@ def test_demo_learns_something() -> None:
     assert abs(learned.final_position - 1.0) < abs(-1.0 - 1.0)
 
 
+def test_demo_loads_the_kernel_with_announcement_before_its_first_policy_search(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from safe_pilco.demo import run_demo
+    from safe_pilco.moments import fused
+    from safe_pilco.pilco import PILCO
+
+    events: list[str] = []
+    real_load, real_search = fused.load_announced, PILCO.optimize_policy
+
+    def announced(say):
+        events.append("load")
+        say("kernel ready")
+        return real_load(say)
+
+    def search(self, *args, **kwargs):
+        events.append("search")
+        return real_search(self, *args, **kwargs)
+
+    monkeypatch.setattr(fused, "load_announced", announced)
+    monkeypatch.setattr(PILCO, "optimize_policy", search)
+    run_demo(seed=0, horizon=10, random_rollouts=1, iterations=1, verbose=True)
+    assert events == ["load", "search"]
+    assert "kernel ready" in capsys.readouterr().out
+    events.clear()
+    run_demo(seed=0, horizon=10, random_rollouts=1, iterations=0, verbose=False)
+    assert events == []  # nothing to learn: nothing loaded
+
+
 def test_list_shows_every_builtin_experiment(capsys: pytest.CaptureFixture[str]) -> None:
     from safe_pilco.experiments import list_experiments
 

@@ -350,48 +350,26 @@ def _run_recording_searches(
     return messages
 
 
-@pytest.mark.parametrize("available", [True, False])
-def test_a_kernel_build_is_announced_before_the_first_policy_search(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, available: bool
-) -> None:
-    """When the fused kernel still has to be compiled, the loop says so (and how it went) before
-    its first policy search, so the wait is explained and not counted in that search's time."""
-    from safe_pilco.moments import fused
-
-    events: list[str] = []
-    monkeypatch.setattr(fused, "is_built", lambda: False)
-    monkeypatch.setattr(fused, "fused_available", lambda: events.append("load") or available)
-    monkeypatch.setattr(fused, "build_seconds", lambda: 123.4)
-    monkeypatch.setattr(fused, "unavailable_reason", lambda: "build failed: no compiler")
-    messages = _run_recording_searches(tmp_path / "run", monkeypatch, events)
-    # loaded before the first search (the propagation itself asks fused_available() again later)
-    assert events[0] == "load" and "search" in events
-    building = [m for m in messages if m.startswith("building the fused C++ kernel")]
-    assert len(building) == 1
-    after = messages[messages.index(building[0]) + 1]
-    if available:
-        assert after == "fused kernel built in 123 s"
-    else:
-        assert (
-            after
-            == "fused kernel unavailable (build failed: no compiler); using the pure-torch path"
-        )
-    # a finished run has nothing left to learn: resuming it neither builds nor says anything of it
-    events.clear()
-    messages.clear()
-    resume_experiment(tmp_path / "run", progress=messages.append)
-    assert events == [] and not any("fused" in m for m in messages)
-
-
-def test_a_built_kernel_is_loaded_silently_before_the_first_policy_search(
+def test_the_kernel_is_loaded_with_announcement_before_the_first_policy_search(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    """The loop hands its progress output to ``fused.load_announced`` (which says when the
+    kernel has to be compiled) before its first policy search, so the wait is explained and not
+    counted in that search's time; resuming a finished run does not load it."""
     from safe_pilco.moments import fused
 
     events: list[str] = []
-    real_load = fused.load_fused
-    monkeypatch.setattr(fused, "is_built", lambda: True)
-    monkeypatch.setattr(fused, "load_fused", lambda: events.append("load") or real_load())
+    real = fused.load_announced
+
+    def announced(say):
+        events.append("load")
+        say("kernel ready")
+        return real(say)
+
+    monkeypatch.setattr(fused, "load_announced", announced)
     messages = _run_recording_searches(tmp_path / "run", monkeypatch, events)
-    assert events[:2] == ["load", "search"]  # loaded before the first search
-    assert not any("fused" in m for m in messages)
+    assert events == ["load", "search"]
+    assert messages.count("kernel ready") == 1
+    events.clear()
+    resume_experiment(tmp_path / "run", progress=messages.append)
+    assert events == []

@@ -19,7 +19,7 @@ import shutil
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from types import ModuleType
@@ -320,6 +320,25 @@ def is_built() -> bool:
     name = _extension_name(compile_flags())
     folder = _build_directory(name)
     return any((folder / f"{name}{suffix}").is_file() for suffix in (".so", ".pyd"))
+
+
+def load_announced(say: Callable[[str], None]) -> ModuleType | None:
+    """:func:`load_fused`, telling ``say`` when the kernel has to be compiled first (a few
+    minutes), and then how long that took or why the kernel is unavailable; silent when
+    :func:`is_built`. For the long-running entry points (the learning loop, the demo), so that
+    the wait is explained and not counted in the first policy search's time."""
+    if is_built():
+        return load_fused()
+    say(
+        "building the fused C++ kernel (first use with this source, torch and Python: a few "
+        "minutes; cached afterwards)"
+    )
+    module = load_fused()
+    if module is not None:
+        say(f"fused kernel built in {build_seconds():.0f} s")
+    else:
+        say(f"fused kernel unavailable ({unavailable_reason()}); using the pure-torch path")
+    return module
 
 
 def fused_available() -> bool:

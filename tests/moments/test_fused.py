@@ -506,6 +506,32 @@ def test_is_built_tells_whether_loading_would_compile(kernel, tmp_path):
     assert "BUILT: True" in fresh(**{fused.ENV_BUILD_DIR: str(empty), fused.ENV_DISABLE: "1"})
 
 
+@pytest.mark.parametrize("outcome", ["cached", "built", "failed"])
+def test_load_announced_says_when_it_compiles(monkeypatch, outcome):
+    """Silent when the build is cached; otherwise it says that it builds, then how long that
+    took or why the kernel is unavailable; it returns what ``load_fused`` returns."""
+    module = object()
+    monkeypatch.setattr(fused, "is_built", lambda: outcome == "cached")
+    monkeypatch.setattr(fused, "load_fused", lambda: None if outcome == "failed" else module)
+    monkeypatch.setattr(fused, "build_seconds", lambda: 151.6)
+    monkeypatch.setattr(fused, "unavailable_reason", lambda: "C++ compiler 'c++' not found")
+    said: list[str] = []
+    got = fused.load_announced(said.append)
+    assert got is (None if outcome == "failed" else module)
+    if outcome == "cached":
+        assert said == []
+        return
+    assert len(said) == 2 and said[0].startswith("building the fused C++ kernel (first use")
+    assert (
+        said[1]
+        == {
+            "built": "fused kernel built in 152 s",
+            "failed": "fused kernel unavailable (C++ compiler 'c++' not found); using the pure-torch "
+            "path",
+        }[outcome]
+    )
+
+
 def test_kernel_isa_auto_follows_the_cpu_and_can_be_switched(kernel):
     """``auto`` takes AVX-512 exactly where torch detects it; ``default`` is the build's own
     pass; a bad request names the argument; both passes agree to rounding."""
