@@ -202,12 +202,17 @@ def _clear_stale_lock(build_dir: Path, max_age: float = STALE_LOCK_SECONDS) -> N
         time.sleep(min(1.0, max_age - age + 0.01))
 
 
+def _build_target(flags: list[str]) -> tuple[str, Path]:
+    """The build's name for ``flags`` and the folder it is built into."""
+    name = _extension_name(flags)
+    return name, _build_directory(name)
+
+
 def _build() -> ModuleType:
     from torch.utils import cpp_extension
 
     flags = compile_flags()
-    name = _extension_name(flags)
-    build_dir = _build_directory(name)
+    name, build_dir = _build_target(flags)
     build_dir.mkdir(parents=True, exist_ok=True)
     _clear_stale_lock(build_dir)
     with _ninja_on_path():
@@ -317,8 +322,7 @@ def is_built() -> bool:
     the build folder. Builds nothing and imports no kernel."""
     if _loaded or _disabled():
         return True
-    name = _extension_name(compile_flags())
-    folder = _build_directory(name)
+    name, folder = _build_target(compile_flags())
     return any((folder / f"{name}{suffix}").is_file() for suffix in (".so", ".pyd"))
 
 
