@@ -6,13 +6,21 @@ repository's ``experiments/`` folder are the same configurations written out as 
 them in sync). ``safe-pilco run NAME`` works without any file; a TOML file, or ``--set key=value``
 overrides, may change any known key. Unknown keys and values of the wrong type are errors that
 name the key.
+
+Every size that multiplies work or memory has an upper bound (:data:`INT_BOUNDS`, the list bounds
+:data:`MAX_DIM` and :data:`MAX_CONSTRAINTS`, and the totals :data:`MAX_TRANSITIONS`,
+:data:`MAX_MODEL_DATA` and :data:`MAX_EXACT_DATA`), generous for every real PILCO use but low
+enough that a typo such as ``horizon = 1000000000`` is a :class:`ConfigError` instead of a run
+that grows its memory without end.
 """
 
 from __future__ import annotations
 
 import copy
 import math
+import os
 import re
+import stat
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -331,6 +339,89 @@ class ConfigError(ValueError):
     """An experiment configuration is invalid; the message names the key."""
 
 
+# ------------------------------------------------------------------------------------- bounds
+# Upper bounds on the sizes that multiply work or memory. Each is generous for every real PILCO
+# use: pilco-matlab's largest scenario (cart-double-pendulum) has horizon 100 at dt = 0.05,
+# 200 RBF centres and a FITC GP with 400 inducing inputs; MuJoCo tasks run ~1000 steps.
+
+#: State, feature and action dimensions: the length of initial_state.mean (and std),
+#: cost.target, each row and the number of rows of cost.weights, controller.max_action,
+#: angle_dims, mpc.state_weights (rows and columns), mpc.action_weights and each list inside a
+#: safety.constraints table. The largest real PILCO state has 12 dimensions (unicycle) and
+#: MuJoCo's largest observation (Humanoid) 348-376; the GP has one output per dimension and its
+#: moment matching one term per output pair, so more than 1000 is no real use.
+MAX_DIM = 1_000
+#: safety.constraints: each adds a violation probability per predicted step; Safe-PILCO's
+#: examples use one or two.
+MAX_CONSTRAINTS = 100
+#: horizon × (random_rollouts + iterations), every transition the run records (rejected
+#: iterations record none): all are kept in memory, in data.npz and in episodes/. A MuJoCo-scale
+#: PILCO run (horizon 1000, 100 episodes) is 1e5; 1e6 transitions of a 20-dimensional state are
+#: ~0.4 GB of arrays.
+MAX_TRANSITIONS = 1_000_000
+#: The most data a sparse GP (model.type "sparse", or "auto" above sparse_above) is fitted to:
+#: model.max_data, or every transition when model.max_data = 0. FITC holds (outputs, M, n)
+#: matrices: at n = 1e5 and M = 300 that is 240 MB per output and matrix. Also the upper bound of
+#: model.max_data itself.
+MAX_MODEL_DATA = 100_000
+#: The most data the exact GP (model.type "exact") is fitted to, and the upper bound of
+#: model.sparse_above (so "auto" never fits an exact GP to more): its (n, n) kernel matrices take
+#: 800 MB per output at n = 1e4 and a rollout's prediction time grows as n² (3.9 s at n = 3000 on
+#: the CI machine, docs/performance.md, so ~45 s at 1e4, per evaluation of the policy search).
+MAX_EXACT_DATA = 10_000
+
+#: TOML's largest integer: the bound of the integer keys that multiply no work or memory,
+#: ``seed`` (only hashed into the generators' seeds) and ``success.steps`` (only compared with an
+#: episode's length; more than the horizon can never be met, which is the user's choice), so
+#: that the run's config.toml stays valid TOML.
+TOML_INT_MAX = 2**63 - 1
+
+#: The integer keys: (lowest, highest, note on the lowest), with why each upper bound.
+INT_BOUNDS: dict[str, tuple[int, int, str]] = {
+    "seed": (0, TOML_INT_MAX, ""),
+    # MuJoCo's 1000-step episodes ×10 (pilco-matlab's longest: 100); memory of a rollout's
+    # propagation grows with it, the total data too (MAX_TRANSITIONS)
+    "horizon": (1, 10_000, ""),
+    # action repeat: environment steps per decision (work only; the state is recorded once per
+    # decision). The built-ins use <= 5 and MuJoCo's frame skips 1-5; 1000 allows e.g. a 1 ms
+    # simulator step under a 1 s decision.
+    "subs": (1, 1_000, ""),
+    # PILCO uses 1-5 random episodes; the total data is capped by MAX_TRANSITIONS as well
+    "random_rollouts": (1, 1_000, ""),
+    # pilco-matlab learns in 15-20 episodes; each iteration is a policy search of minutes, so
+    # 1000 is weeks of work. The total data is capped by MAX_TRANSITIONS as well.
+    "iterations": (0, 1_000, ""),
+    # torch intra-op threads: more than any machine's hardware threads (2 × 192 cores × 2 = 768)
+    "threads": (1, 1_024, ""),
+    # 5× pilco-matlab's largest RBF controller (200); its moment matching costs O(N²) per step
+    "controller.num_basis": (1, 1_000, ""),
+    # each restart is a whole fit; PILCO uses 1-2
+    "model.restarts": (1, 100, ""),
+    # optimiser iterations (work only); pilco-matlab trains the GP with 300-500 line searches
+    "model.maxiter": (1, 100_000, ""),
+    "model.max_data": (0, MAX_MODEL_DATA, " (0: no limit)"),
+    # 5× pilco-matlab's 400; the sparse GP's prediction with M inducing inputs costs the exact
+    # GP's at n = M, so this stays well below MAX_EXACT_DATA
+    "model.inducing": (1, 2_000, ""),
+    "model.sparse_above": (0, MAX_EXACT_DATA, ""),
+    # optimiser iterations (work only); pilco-matlab's policy search uses 150-300 line searches
+    "policy.maxiter": (1, 100_000, ""),
+    # restarts of the policy search; with policy.batched they are propagated together, so
+    # memory grows with them; PILCO uses 1-3
+    "policy.restarts": (1, 100, ""),
+    "policy.initial_restarts": (1, 100, ""),
+    # each attempt is a policy search; the default is 5
+    "safety.max_attempts": (1, 100, ""),
+    # look-ahead of the safety filter, solved at every step: work per episode ∝ horizon × this
+    "filter.horizon": (1, 1_000, ""),
+    # GP-MPC look-ahead, solved at every step; the GP-MPC literature uses 10-50
+    "mpc.horizon": (1, 1_000, ""),
+    # optimiser iterations per MPC step (work only); the default is 3
+    "mpc.iterations": (1, 1_000, ""),
+    "success.steps": (1, TOML_INT_MAX, ""),
+}
+
+
 def list_experiments() -> list[str]:
     return sorted(BUILTIN)
 
@@ -365,7 +456,14 @@ def apply_overrides(config: dict[str, Any], overrides: list[str]) -> dict[str, A
         if "=" not in item:
             raise ConfigError(f"--set {item!r}: expected key=value")
         key, text = item.split("=", 1)
-        parts = key.strip().split(".")
+        parts = [p.strip() for p in key.split(".")]
+        if not key.strip():
+            raise ConfigError(f"--set {item!r}: empty key")
+        if not all(parts):
+            raise ConfigError(
+                f"--set {item!r}: empty part in key {key.strip()!r} (expected names joined by "
+                "single dots, e.g. model.max_data)"
+            )
         update: dict[str, Any] = {}
         node = update
         for p in parts[:-1]:
@@ -388,21 +486,60 @@ def _merge_env_kwargs(config: dict[str, Any], parts: list[str], value: Any) -> d
     return out
 
 
+def read_toml(path: Path | str) -> dict[str, Any]:
+    """The table in a TOML file; :class:`ConfigError` naming the file when it is missing, not a
+    regular file, unreadable, not UTF-8 text or not valid TOML (a leading UTF-8 byte-order mark
+    is allowed)."""
+    path = Path(path)
+    try:
+        mode = path.stat().st_mode
+    except (FileNotFoundError, NotADirectoryError):
+        raise ConfigError(f"{path}: no such file") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read ({exc.strerror or exc})") from exc
+    except ValueError as exc:  # e.g. an embedded NUL character
+        raise ConfigError(f"{str(path)!r}: not a valid file name ({exc})") from exc
+    if stat.S_ISDIR(mode):
+        raise ConfigError(f"{path}: is a directory, not a TOML file")
+    if not stat.S_ISREG(mode):
+        raise ConfigError(f"{path}: not a regular file")
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read ({exc.strerror or exc})") from exc
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(
+            f"{path}: not UTF-8 text (byte 0x{raw[exc.start]:02x} at offset {exc.start}); "
+            "TOML files are UTF-8"
+        ) from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+
+
+def _looks_like_path(name: str) -> bool:
+    """A ``safe-pilco run`` argument meant as a file: it ends with .toml or has a separator."""
+    separators = {"/", os.sep} | ({os.altsep} if os.altsep else set())
+    return name.endswith(".toml") or any(sep in name for sep in separators)
+
+
 def load_experiment(name_or_path: str, overrides: list[str] | None = None) -> dict[str, Any]:
-    """A validated configuration from a built-in name or a TOML file, with overrides applied."""
-    path = Path(name_or_path)
+    """A validated configuration from a built-in name or a TOML file, with overrides applied.
+
+    A name that ends with ``.toml`` or contains a path separator is a file (:func:`read_toml`'s
+    errors name it); any other name must be a built-in experiment.
+    """
     if name_or_path in BUILTIN:
         config = _merge(DEFAULTS, BUILTIN[name_or_path])
-    elif path.suffix == ".toml" and path.is_file():
-        try:
-            data = tomllib.loads(path.read_text())
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
-        config = _merge(DEFAULTS, data)
+    elif _looks_like_path(name_or_path):
+        config = _merge(DEFAULTS, read_toml(name_or_path))
     else:
         raise ConfigError(
-            f"experiment {name_or_path!r}: not a built-in experiment ({', '.join(list_experiments())}) "
-            "nor an existing .toml file"
+            f"experiment {name_or_path!r}: not a built-in experiment "
+            f"({', '.join(list_experiments())}) nor a .toml file"
         )
     config = apply_overrides(config, overrides or [])
     validate(config)
@@ -433,6 +570,71 @@ def _numbers(v: Any) -> bool:
     )
 
 
+def _lookup(config: dict[str, Any], key: str) -> Any:
+    """The value at a dotted key path such as ``model.max_data``."""
+    node: Any = config
+    for part in key.split("."):
+        node = node[part]
+    return node
+
+
+def _check_length(items: list[Any], key: str, limit: int = MAX_DIM) -> None:
+    _check(len(items) <= limit, key, f"expected at most {limit} entries, got {len(items)}")
+
+
+def _check_matrix_length(rows: list[Any], key: str) -> None:
+    """A list of numbers or of rows: at most :data:`MAX_DIM` rows, each at most as long."""
+    _check_length(rows, key)
+    for i, row in enumerate(rows):
+        if isinstance(row, list):
+            _check_length(row, f"{key}[{i}]")
+
+
+def _validate_data_size(config: dict[str, Any]) -> None:
+    """Bound the data the run records and the GP is fitted to (not any one key's bound).
+
+    The run records ``horizon × (random_rollouts + iterations)`` transitions (``subs`` repeats an
+    action without recording more); with ``model.max_data = 0`` the GP is fitted to all of them,
+    so its memory grows with every episode. The total is capped by :data:`MAX_TRANSITIONS`; the
+    GP's data, ``min(model.max_data, total)`` or the total when ``model.max_data = 0``, by
+    :data:`MAX_EXACT_DATA` for the exact GP and :data:`MAX_MODEL_DATA` for the sparse one
+    (``"auto"`` is sparse above ``model.sparse_above <= MAX_EXACT_DATA``). A longer run with an
+    unlimited GP is rejected with the fix named (set ``model.max_data``, or use the sparse GP),
+    rather than accepted to run out of memory hours later.
+    """
+    horizon, random, iterations = (
+        config["horizon"],
+        config["random_rollouts"],
+        config["iterations"],
+    )
+    total = horizon * (random + iterations)
+    product = f"horizon × (random_rollouts + iterations) = {horizon} × ({random} + {iterations})"
+    if total > MAX_TRANSITIONS:
+        raise ConfigError(
+            f"horizon × (random_rollouts + iterations): {horizon} × ({random} + {iterations}) = "
+            f"{total} transitions, expected at most {MAX_TRANSITIONS} (every transition is kept "
+            "in memory and in data.npz)"
+        )
+    model = config["model"]
+    max_data = model["max_data"]
+    n = min(max_data, total) if max_data else total
+    exact = model["type"] == "exact"
+    limit = MAX_EXACT_DATA if exact else MAX_MODEL_DATA
+    if n > limit:
+        kind = (
+            "the exact GP (model.type = 'exact'), whose n × n kernel matrices grow as n²,"
+            if exact
+            else "the sparse GP"
+        )
+        other = " or use model.type = 'auto' or 'sparse'" if exact else ""
+        allowed = "0 (no limit)" if not max_data else str(max_data)
+        raise ConfigError(
+            f"model.max_data: {kind} would be fitted to {n} transitions ({product} = {total}, "
+            f"model.max_data = {allowed}), expected at most {limit}: set model.max_data to at "
+            f"most {limit}{other}"
+        )
+
+
 def validate(config: dict[str, Any]) -> None:
     """Check types and ranges; raises :class:`ConfigError` naming the key."""
     _check(
@@ -444,14 +646,13 @@ def validate(config: dict[str, Any]) -> None:
         "expected a plain name of letters, digits, '.', '_' and '-' that does not start with '.' "
         f"(it names the run directory; no path separators), got {config['name']!r}",
     )
-    for key in ("seed", "horizon", "subs", "random_rollouts", "iterations", "threads"):
-        _check(_is_int(config[key]), key, f"expected an integer, got {config[key]!r}")
-    _check(config["seed"] >= 0, "seed", "expected >= 0")
-    _check(config["horizon"] >= 1, "horizon", "expected >= 1")
-    _check(config["subs"] >= 1, "subs", "expected >= 1")
-    _check(config["random_rollouts"] >= 1, "random_rollouts", "expected >= 1")
-    _check(config["iterations"] >= 0, "iterations", "expected >= 0")
-    _check(config["threads"] >= 1, "threads", "expected >= 1")
+    for key, (low, high, note) in INT_BOUNDS.items():
+        value = _lookup(config, key)
+        _check(
+            _is_int(value) and low <= value <= high,
+            key,
+            f"expected an integer in [{low}, {high}]{note}, got {value!r}",
+        )
     _check(isinstance(config["normalize"], bool), "normalize", "expected true or false")
     _check(
         isinstance(config["angle_dims"], list)
@@ -459,9 +660,11 @@ def validate(config: dict[str, Any]) -> None:
         "angle_dims",
         "expected a list of state indices",
     )
+    _check_length(config["angle_dims"], "angle_dims")
     _check(isinstance(config["env_kwargs"], dict), "env_kwargs", "expected a table")
     init = config["initial_state"]
     _check(_numbers(init["mean"]), "initial_state.mean", "expected a list of numbers")
+    _check_length(init["mean"], "initial_state.mean")
     _check(
         _numbers(init["std"])
         and len(init["std"]) == len(init["mean"])
@@ -476,11 +679,6 @@ def validate(config: dict[str, Any]) -> None:
         f"expected 'rbf' or 'linear', got {ctrl['type']!r}",
     )
     _check(
-        _is_int(ctrl["num_basis"]) and ctrl["num_basis"] >= 1,
-        "controller.num_basis",
-        "expected an integer >= 1",
-    )
-    _check(
         ctrl["squash"] in ("sin", "sat"),
         "controller.squash",
         f"expected 'sin' or 'sat', got {ctrl['squash']!r}",
@@ -490,6 +688,7 @@ def validate(config: dict[str, Any]) -> None:
         "controller.max_action",
         "expected a list of positive numbers (empty: the environment's action bounds)",
     )
+    _check_length(ctrl["max_action"], "controller.max_action")
     cost = config["cost"]
     _check(
         cost["type"] in ("saturating", "quadratic"),
@@ -502,6 +701,7 @@ def validate(config: dict[str, Any]) -> None:
         f"expected 'state' or 'features', got {cost['on']!r}",
     )
     _check(_numbers(cost["target"]), "cost.target", "expected a list of numbers")
+    _check_length(cost["target"], "cost.target")
     w = cost["weights"]
     _check(
         _numbers(w)
@@ -513,19 +713,8 @@ def validate(config: dict[str, Any]) -> None:
         "cost.weights",
         "expected a list of numbers (diagonal) or a list of rows of equal length",
     )
+    _check_matrix_length(w, "cost.weights")
     model = config["model"]
-    for key, low, note in (
-        ("restarts", 1, ""),
-        ("maxiter", 1, ""),
-        ("max_data", 0, " (0: no limit)"),
-        ("inducing", 1, ""),
-        ("sparse_above", 0, ""),
-    ):
-        _check(
-            _is_int(model[key]) and model[key] >= low,
-            f"model.{key}",
-            f"expected an integer >= {low}{note}",
-        )
     _check(
         _number(model["noise_floor"]) and model["noise_floor"] >= 0,
         "model.noise_floor",
@@ -537,8 +726,6 @@ def validate(config: dict[str, Any]) -> None:
         f"expected 'auto', 'exact' or 'sparse', got {model['type']!r}",
     )
     pol = config["policy"]
-    for key in ("maxiter", "restarts", "initial_restarts"):
-        _check(_is_int(pol[key]) and pol[key] >= 1, f"policy.{key}", "expected an integer >= 1")
     _check(isinstance(pol["batched"], bool), "policy.batched", "expected true or false")
     safety = config["safety"]
     _check(isinstance(safety["enabled"], bool), "safety.enabled", "expected true or false")
@@ -547,6 +734,7 @@ def validate(config: dict[str, Any]) -> None:
         "safety.constraints",
         f"expected a list of constraint tables, got {safety['constraints']!r}",
     )
+    _check_length(safety["constraints"], "safety.constraints", MAX_CONSTRAINTS)
     if safety["enabled"]:
         _check(
             bool(safety["constraints"]),
@@ -560,6 +748,9 @@ def validate(config: dict[str, Any]) -> None:
             f"{key}.type",
             "expected a table with type 'box', 'halfspace' or 'circle'",
         )
+        for field, item in spec.items():
+            if isinstance(item, list):
+                _check_length(item, f"{key}.{field}")
     _check(
         _number(safety["threshold"]) and 0 < safety["threshold"] < 1,
         "safety.threshold",
@@ -574,11 +765,6 @@ def validate(config: dict[str, Any]) -> None:
         safety["aggregation"] in ("union", "independent", "max"),
         "safety.aggregation",
         "expected 'union', 'independent' or 'max'",
-    )
-    _check(
-        _is_int(safety["max_attempts"]) and safety["max_attempts"] >= 1,
-        "safety.max_attempts",
-        "expected an integer >= 1",
     )
     _check(
         _number(safety["increase"]) and safety["increase"] > 1,
@@ -602,10 +788,8 @@ def validate(config: dict[str, Any]) -> None:
         "success.type",
         f"expected 'terminated', 'final_cost' or 'no_termination', got {succ['type']!r}",
     )
-    _check(
-        _is_int(succ["steps"]) and succ["steps"] >= 1, "success.steps", "expected an integer >= 1"
-    )
     _check(_number(succ["threshold"]), "success.threshold", "expected a finite number")
+    _validate_data_size(config)
 
 
 def _validate_filter_and_mpc(config: dict[str, Any]) -> None:
@@ -622,30 +806,22 @@ def _validate_filter_and_mpc(config: dict[str, Any]) -> None:
         _check(
             isinstance(c, int | float) and 0 < c < 1, f"{table}.confidence", "expected 0 < 1-δ < 1"
         )
-        _check(
-            _is_int(spec["horizon"]) and spec["horizon"] >= 1,
-            f"{table}.horizon",
-            "expected an integer >= 1",
-        )
         p = spec["slack_penalty"]
         _check(isinstance(p, int | float) and p > 0, f"{table}.slack_penalty", "expected > 0")
     _check(isinstance(filt["explore"], bool), "filter.explore", "expected true or false")
-    _check(
-        _is_int(mpc["iterations"]) and mpc["iterations"] >= 1,
-        "mpc.iterations",
-        "expected an integer >= 1",
-    )
     sw = mpc["state_weights"]
     _check(
         _numbers(sw) or (isinstance(sw, list) and all(_numbers(row) for row in sw)),
         "mpc.state_weights",
         "expected a list of numbers (diagonal) or a list of rows (empty: cost.weights)",
     )
+    _check_matrix_length(sw, "mpc.state_weights")
     _check(
         _numbers(mpc["action_weights"]) and all(w > 0 for w in mpc["action_weights"]),
         "mpc.action_weights",
         "expected a list of positive numbers (empty: 0.01 per action)",
     )
+    _check_length(mpc["action_weights"], "mpc.action_weights")
     tw = mpc["terminal_weight"]
     _check(isinstance(tw, int | float) and tw >= 0, "mpc.terminal_weight", "expected >= 0")
     _check(

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -22,6 +23,7 @@ import torch
 from .constraints import BoxConstraint, Constraint, EllipsoidObstacle, HalfspaceConstraint
 from .controllers import Controller, LinearController, RBFController
 from .costs import Cost, FeatureCost, NormalizedCost, QuadraticCost, SaturatingCost
+from .errors import RunDirectoryError
 from .experiments import ConfigError, to_toml, validate
 from .features import StateFeatures, select
 from .filters import FilteredPolicy, filter_from_config
@@ -31,7 +33,16 @@ from .mpc import mpc_from_config
 from .pilco import PILCO
 from .risk import RiskEstimator
 from .rollout import Episode, Policy, controller_policy, random_policy, rollout, training_pairs
-from .runs import RunDirectory, atomic_write_npz, atomic_write_text, load_npz, metrics_csv, sha256
+from .runs import (
+    RunDirectory,
+    RunLock,
+    atomic_write_npz,
+    atomic_write_text,
+    first_difference,
+    load_npz,
+    metrics_csv,
+    sha256,
+)
 from .safe import SafePILCO
 from .transforms import StateNormalizer
 
@@ -206,14 +217,8 @@ class LearningLoop:
         atomic_write_text(self.run.root / "metrics.csv", metrics_csv(self.rows))
         self._write_decisions()
         checkpoint: dict[str, dict[str, np.ndarray]] = {}
-        if self.model is not None:
-            checkpoint["model"] = {
-                "lengthscales": self.model.lengthscales.detach().numpy(),
-                "signal_variance": self.model.signal_variance.detach().numpy(),
-                "noise_variance": self.model.noise_variance.detach().numpy(),
-            }
-            if isinstance(self.model, SparseMGPR):
-                checkpoint["model"]["inducing"] = self.model.inducing.detach().numpy()
+        if self.model is not None:  # the unconstrained parameters: they round-trip exactly
+            checkpoint["model"] = _arrays(self.model.parameter_state())
         if self.controller is not None:
             checkpoint["controller"] = _arrays(self.controller.state_dict())
         if self.last_accepted is not None:
@@ -251,51 +256,106 @@ class LearningLoop:
         return [int(r["episode"]) for r in self.rows if r["kind"] != "rejected"]
 
     def restore(self) -> int:
-        """Load the checkpoint (if any); returns the number of finished episodes."""
-        loaded = self.run.read_checkpoint()
-        if loaded is None:
+        """Load the newest usable checkpoint (if any); returns the number of finished episodes.
+
+        Nothing in the run directory is written. A generation whose episode files or model
+        cannot be used is skipped for the previous one, with a
+        :class:`~safe_pilco.runs.CheckpointWarning` naming the file; when none can be used,
+        :class:`~safe_pilco.errors.RunDirectoryError` says why.
+        """
+        restored = self.run.read_checkpoint(self._restored_state)
+        if restored is None:
             return 0
-        state, arrays = loaded
-        done = int(state["iterations_done"])
-        for i, digest in zip(state["episode_files"], state["episode_checksums"], strict=True):
+        for key, value in restored.items():
+            setattr(self, key, value)
+        return len(self.rows)
+
+    def _restored_state(
+        self, state: dict[str, Any], arrays: dict[str, dict[str, np.ndarray]]
+    ) -> dict[str, Any]:
+        """The loop's attributes rebuilt from one checkpoint generation (``self`` untouched);
+        :class:`ValueError` naming the file or the key when the generation cannot be used."""
+        try:
+            files = [int(i) for i in state["episode_files"]]
+            digests = list(state["episode_checksums"])
+            done = int(state["iterations_done"])
+            out: dict[str, Any] = {
+                "rows": list(state["rows"])[:done],
+                "penalty": float(state["penalty"]),
+                "decisions": list(state["decisions"]),
+            }
+            normalizer = state.get("normalizer")
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"{self.run.checkpoint_dir}: state.json lacks {exc}") from exc
+        if len(out["rows"]) != done or len(files) != len(digests):
+            raise ValueError(f"{self.run.checkpoint_dir}: state.json is inconsistent")
+        episodes = []
+        for i, digest in zip(files, digests, strict=True):
             path = self.run.episode_path(i)
             if not path.exists() or sha256(path) != digest:
                 raise ValueError(f"{path}: missing or does not match the checkpoint's checksum")
-            self.episodes.append(Episode.from_arrays(load_npz(path)))
-        self.rows = list(state["rows"])[:done]
-        self.penalty = float(state["penalty"])
-        self.decisions = list(state["decisions"])
-        if "last_accepted" in arrays:
-            self.last_accepted = {k: torch.as_tensor(v) for k, v in arrays["last_accepted"].items()}
-        if state.get("normalizer") is not None:
-            self.normalizer = StateNormalizer.from_state_dict(state["normalizer"])
-        if "controller" in arrays:
-            self.controller = self._new_controller()
-            self.controller.load_state_dict(
-                {k: torch.as_tensor(v) for k, v in arrays["controller"].items()}
-            )
-        if "model" in arrays:
-            X, Y = self._training_data()
-            m = arrays["model"]
-            hyper = {
-                "lengthscales": torch.as_tensor(m["lengthscales"]),
-                "signal_variance": torch.as_tensor(m["signal_variance"]),
-                "noise_variance": torch.as_tensor(m["noise_variance"]),
+            episodes.append(Episode.from_arrays(load_npz(path)))
+        out["episodes"] = episodes
+        out["normalizer"] = (
+            None if normalizer is None else StateNormalizer.from_state_dict(normalizer)
+        )
+        out["last_accepted"] = (
+            {k: torch.as_tensor(v) for k, v in arrays["last_accepted"].items()}
+            if "last_accepted" in arrays
+            else None
+        )
+        restoring, self.episodes, self.normalizer = (
+            (self.episodes, self.normalizer),
+            episodes,
+            out["normalizer"],
+        )
+        try:
+            out["controller"] = out["model"] = None
+            if "controller" in arrays:
+                controller = self._new_controller()
+                try:
+                    controller.load_state_dict(
+                        {k: torch.as_tensor(v) for k, v in arrays["controller"].items()}
+                    )
+                except (RuntimeError, KeyError) as exc:
+                    raise ValueError(f"controller.npz: cannot be loaded ({exc})") from exc
+                out["controller"] = controller
+            if "model" in arrays:
+                out["model"] = self._restored_model(arrays["model"])
+        finally:
+            self.episodes, self.normalizer = restoring
+        return out
+
+    def _restored_model(self, saved: dict[str, np.ndarray]) -> MGPR:
+        """The dynamics GP of a checkpoint, on the data of the restored episodes."""
+        X, Y = self._training_data()
+        floor = self.config["model"]["noise_floor"]
+        params = {k: torch.as_tensor(v) for k, v in saved.items()}
+        if "lengthscales" in params:  # format 2: transformed values, converted as well as can be
+            params = {
+                "_log_lengthscales": params["lengthscales"].log(),
+                "_log_signal_variance": params["signal_variance"].log(),
+                "_raw_noise": (params["noise_variance"] - floor).log(),
+                **({"_inducing": params["inducing"]} if "inducing" in params else {}),
             }
-            floor = self.config["model"]["noise_floor"]
-            if "inducing" in m:
-                self.model = SparseMGPR(
-                    X, Y, inducing=torch.as_tensor(m["inducing"]), noise_floor=floor, **hyper
-                )
-            else:
-                self.model = MGPR(X, Y, noise_floor=floor, **hyper)
-        # Files of an episode that was being written when the run stopped are rewritten later;
-        # the metrics, decisions and data files are regenerated from the checkpoint now.
+        if "_inducing" in params:
+            model: MGPR = SparseMGPR(X, Y, inducing=params["_inducing"], noise_floor=floor)
+        else:
+            model = MGPR(X, Y, noise_floor=floor)
+        try:
+            model.load_parameter_state(params)
+        except ValueError as exc:
+            raise ValueError(f"model.npz: {exc}") from exc
+        return model
+
+    def _write_derived_files(self) -> None:
+        """Regenerate ``metrics.csv``, ``decisions.jsonl`` and ``data.npz`` from the restored
+        state (a file of an episode that was being written when the run stopped is rewritten
+        when that episode is recomputed)."""
         atomic_write_text(self.run.root / "metrics.csv", metrics_csv(self.rows))
         self._write_decisions()
         if self.episodes:
             atomic_write_npz(self.run.root / "data.npz", self._data_arrays())
-        return done
 
     # --------------------------------------------------------------------------- the loop
     def _training_data(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -341,13 +401,32 @@ class LearningLoop:
         return SparseMGPR(X, Y, inducing=inducing, noise_floor=floor, **hyper)
 
     def run_all(self) -> list[dict[str, Any]]:
-        """Run (or continue) the loop to the configured number of episodes."""
+        """Run (or continue) the loop to the configured number of episodes.
+
+        The process owns the run directory meanwhile (:class:`~safe_pilco.runs.RunLock`). An
+        existing run is continued only when its saved configuration equals this one, every key
+        alike; otherwise :class:`~safe_pilco.errors.RunDirectoryError` names the first key that
+        differs, and nothing is written.
+        """
         torch.set_num_threads(self.config["threads"])
-        self.run.root.mkdir(parents=True, exist_ok=True)
+        prepare_run_directory(self.run.root)
+        self._check_saved_config()  # before the lock too: a refused run leaves no trace
+        with RunLock(self.run.root):
+            return self._run_owned()
+
+    def _check_saved_config(self) -> bool:
+        """Whether the run directory has a saved configuration (equal to this one, or raise)."""
         if not self.run.config_path.exists():
+            return False
+        check_same_config(self.run.root, read_run_config(self.run.root), self.config)
+        return True
+
+    def _run_owned(self) -> list[dict[str, Any]]:
+        if not self._check_saved_config():
             atomic_write_text(self.run.config_path, to_toml(self.config))
         start = self.restore()
         if start:
+            self._write_derived_files()
             self.say(f"resuming {self.run.root} after {start} of {self.total_episodes} episodes")
         if max(start, self.config["random_rollouts"]) < self.total_episodes:
             fused.load_announced(self.say)  # before the first policy search
@@ -601,25 +680,50 @@ class LearningLoop:
 
 def read_run_config(run_dir: Path | str) -> dict[str, Any]:
     """The configuration saved in a run directory, merged with the defaults (validated later)."""
-    import tomllib
-
-    from .experiments import DEFAULTS, _merge
+    from .experiments import DEFAULTS, _merge, read_toml
 
     path = Path(run_dir) / "config.toml"
     if not path.exists():
-        raise ConfigError(f"{run_dir}: not a run directory (no config.toml)")
+        raise RunDirectoryError(f"{run_dir}: not a run directory (no config.toml)")
+    return _merge(DEFAULTS, read_toml(path))
+
+
+def prepare_run_directory(root: Path) -> None:
+    """Create the run directory ``root`` if needed; :class:`RunDirectoryError` when it is a
+    file, cannot be created or written, or is a non-empty folder that holds no run."""
+    if root.exists() and not root.is_dir():
+        raise RunDirectoryError(f"{root}: exists and is not a directory")
     try:
-        return _merge(DEFAULTS, tomllib.loads(path.read_text()))
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+        root.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise RunDirectoryError(
+            f"{root}: cannot create the run directory ({exc.strerror})"
+        ) from exc
+    if not os.access(root, os.W_OK | os.X_OK):
+        raise RunDirectoryError(f"{root}: the run directory is not writable")
+    foreign = [p.name for p in root.iterdir() if p.name != RunLock.FILENAME]
+    if foreign and not (root / "config.toml").exists():
+        raise RunDirectoryError(
+            f"{root}: not empty and not a run directory (no config.toml; holds {sorted(foreign)[0]!r}"
+            f"{' and more' if len(foreign) > 1 else ''}); choose another --out"
+        )
+
+
+def check_same_config(root: Path, saved: dict[str, Any], config: dict[str, Any]) -> None:
+    """:class:`RunDirectoryError` unless ``config`` equals the run's saved configuration."""
+    diff = first_difference(saved, config)
+    if diff is not None:
+        key, was, given = diff
+        raise RunDirectoryError(
+            f"{root}: holds a run of {saved.get('name')!r} seed {saved.get('seed')} whose {key} is "
+            f"{was!r}, not {given!r}; continue it with `safe-pilco resume {root}` or choose "
+            "another --out"
+        )
 
 
 def load_run(run_dir: Path | str) -> LearningLoop:
-    """A :class:`LearningLoop` restored from a run directory's checkpoint (nothing is run).
-
-    Restoring regenerates ``metrics.csv``, ``decisions.jsonl`` and ``data.npz`` from the
-    checkpoint; do not call it on a directory that a running loop is writing.
-    """
+    """A :class:`LearningLoop` restored from a run directory's checkpoint (nothing is run and
+    nothing in the directory is written, so it may be called while a loop runs in it)."""
     loop = LearningLoop(read_run_config(run_dir), run_dir, progress=lambda _m: None)
     loop.restore()
     return loop

@@ -2,6 +2,7 @@
 
 Layout of a run directory::
 
+    owner.lock           the lock of the process that runs the loop in it (see :class:`RunLock`)
     config.toml          the full configuration (written once, at the start)
     metrics.csv          one row per finished episode
     data.npz             every transition of the finished episodes
@@ -15,16 +16,21 @@ POSIX). A checkpoint generation is written whole into ``checkpoint.new/`` (``sta
 listing the SHA-256 of the other files and of its own content) and then rotated in: ``checkpoint.prev/`` is removed,
 ``checkpoint/`` is renamed to ``checkpoint.prev/`` and ``checkpoint.new/`` to ``checkpoint/``
 (each a single atomic rename). A crash at any point leaves at least one complete generation.
-:meth:`RunDirectory.read_checkpoint` verifies ``checkpoint/`` against its checksums and, when it
-is missing, truncated, corrupted or refused, warns (naming the file) and falls back to
-``checkpoint.prev/``; at most one episode is then recomputed, identically (the loop's randomness
-is a function of the seed and the episode index). Everything is plain arrays (``.npz`` loaded
+:meth:`RunDirectory.read_checkpoint` verifies ``checkpoint/`` against its checksums, hands it to
+the caller's ``use`` function (which checks the episode files it names and rebuilds the model)
+and, when the generation is missing, truncated, corrupted, refused or cannot be used, warns
+(naming the file) and falls back to ``checkpoint.prev/``; at most one episode is then
+recomputed, identically (the loop's randomness is a function of the seed and the episode
+index). Only the current checkpoint format, checksummed throughout, is read: a ``state.json``
+without its ``format`` and ``state_sha256`` is refused, never taken for an older layout. Everything is plain arrays (``.npz`` loaded
 with ``allow_pickle=False``), JSON or TOML: loading a run never executes code from it.
 """
 
 from __future__ import annotations
 
 import csv
+import errno
+import fcntl
 import hashlib
 import io
 import json
@@ -33,10 +39,16 @@ import shutil
 import tempfile
 import warnings
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from types import TracebackType
+from typing import Any, TypeVar
 
 import numpy as np
+
+from .errors import RunDirectoryError
+
+T = TypeVar("T")
 
 METRIC_FIELDS = [
     "episode",
@@ -197,12 +209,20 @@ class RunDirectory:
         os.replace(new, current)
         _fsync_dir(self.root)
 
-    def read_checkpoint(self) -> tuple[dict[str, Any], dict[str, dict[str, np.ndarray]]] | None:
-        """The newest checkpoint generation that verifies, or ``None`` if there is none.
+    def read_checkpoint(
+        self,
+        use: Callable[[dict[str, Any], dict[str, dict[str, np.ndarray]]], T] | None = None,
+    ) -> T | tuple[dict[str, Any], dict[str, dict[str, np.ndarray]]] | None:
+        """The newest checkpoint generation that verifies and can be used, or ``None`` if there
+        is none.
 
-        ``checkpoint/`` is tried first, then ``checkpoint.prev/``; falling back emits a
-        :class:`CheckpointWarning` naming the file that failed. Raises :class:`ValueError`
-        (naming each file and its problem) when generations exist but none verifies.
+        ``checkpoint/`` is tried first, then ``checkpoint.prev/``. Each generation that verifies
+        against its checksums is passed to ``use(state, arrays)`` (default: returned as it is);
+        a :class:`ValueError` from ``use`` (an episode file it needs is damaged, a saved
+        parameter cannot be loaded) counts as a failed generation. Falling back emits a
+        :class:`CheckpointWarning` naming the file that failed. Raises
+        :class:`~safe_pilco.errors.RunDirectoryError` (naming each file and its problem) when
+        generations exist but none can be used.
         """
         problems: list[str] = []
         for folder in (self.checkpoint_dir, self.previous_checkpoint_dir):
@@ -211,7 +231,8 @@ class RunDirectory:
                     problems.append(f"{folder}: missing")
                 continue
             try:
-                loaded = _read_generation(folder)
+                state, arrays = _read_generation(folder)
+                result = (state, arrays) if use is None else use(state, arrays)
             except ValueError as exc:
                 problems.append(str(exc))
                 continue
@@ -221,15 +242,18 @@ class RunDirectory:
                     CheckpointWarning,
                     stacklevel=2,
                 )
-            return loaded
+            return result
         if problems:
-            raise ValueError("no usable checkpoint: " + "; ".join(problems))
+            raise RunDirectoryError("no usable checkpoint: " + "; ".join(problems))
         return None
 
 
-#: Version of the checkpoint layout written in ``state.json`` ("format"); 2 adds the
-#: ``state_sha256`` checksum of ``state.json`` itself.
-CHECKPOINT_FORMAT = 2
+#: Version of the checkpoint layout written in ``state.json`` ("format"). 2 added the
+#: ``state_sha256`` checksum of ``state.json`` itself; 3 stores the model's unconstrained
+#: parameters exactly as fitted (format 2 stored transformed values that do not round-trip).
+#: Formats 2 and 3 are read; format 1 (no checksum of ``state.json``) is refused.
+CHECKPOINT_FORMAT = 3
+READABLE_FORMATS = (2, 3)
 
 
 class CheckpointWarning(RuntimeWarning):
@@ -271,11 +295,16 @@ def _read_generation(folder: Path) -> tuple[dict[str, Any], dict[str, dict[str, 
         raise ValueError(f"{state_path}: corrupted checkpoint state ({exc})") from exc
     if not isinstance(state, dict):
         raise ValueError(f"{state_path}: corrupted checkpoint state (not a JSON object)")
-    # Checkpoints of the first format (no "format" key) carry no checksum of state.json; in
-    # the current one a damaged "format" or "state_sha256" key is itself detected.
-    if "format" in state or "state_sha256" in state:
-        if state.pop("state_sha256", None) != _state_digest(state):
-            raise ValueError(f"{state_path}: does not match its own checksum (corrupted)")
+    # Every readable format checksums state.json itself: a state without the checksum, or
+    # claiming a format without one, is refused (removing the keys must not skip the check).
+    if state.get("format") not in READABLE_FORMATS or "state_sha256" not in state:
+        raise ValueError(
+            f"{state_path}: refused: format {state.get('format')!r} without a checksum of "
+            f"state.json (readable formats: {', '.join(map(str, READABLE_FORMATS))}, each "
+            "checksummed)"
+        )
+    if state.pop("state_sha256") != _state_digest(state):
+        raise ValueError(f"{state_path}: does not match its own checksum (corrupted)")
     checksums = state.get("checksums")
     if not isinstance(checksums, dict) or not all(
         isinstance(k, str) and isinstance(v, str) for k, v in checksums.items()
@@ -290,3 +319,97 @@ def _read_generation(folder: Path) -> tuple[dict[str, Any], dict[str, dict[str, 
             raise ValueError(f"{path}: missing or does not match its checksum in state.json")
         arrays[filename.removesuffix(".npz")] = load_npz(path)
     return state, arrays
+
+
+def first_difference(saved: Any, given: Any, prefix: str = "") -> tuple[str, Any, Any] | None:
+    """The first key path (in ``saved``'s order) at which two configurations differ, with the
+    saved and the given value; ``None`` when they are equal. Integers and floats of equal value
+    are equal (TOML writes ``1.0`` where a user may give ``1``)."""
+    if isinstance(saved, dict) and isinstance(given, dict):
+        for key in [*saved, *(k for k in given if k not in saved)]:
+            path = f"{prefix}.{key}" if prefix else str(key)
+            if key not in saved or key not in given:
+                return path, saved.get(key, "<absent>"), given.get(key, "<absent>")
+            found = first_difference(saved[key], given[key], path)
+            if found is not None:
+                return found
+        return None
+    if isinstance(saved, list) and isinstance(given, list) and len(saved) == len(given):
+        for i, (a, b) in enumerate(zip(saved, given, strict=True)):
+            found = first_difference(a, b, f"{prefix}[{i}]")
+            if found is not None:
+                return found
+        return None
+    if isinstance(saved, bool) or isinstance(given, bool):
+        same = type(saved) is type(given) and saved == given
+    else:
+        same = saved == given
+    return None if same else (prefix, saved, given)
+
+
+class RunLock:
+    """Exclusive ownership of a run directory for one process: an ``flock`` on ``owner.lock``.
+
+    The operating system releases the lock when the process ends, however it ends (``kill -9``
+    included), so there is no stale lock to detect and no age to guess. The file holds the
+    owner's pid, for the message another process gets. :meth:`acquire` never waits: a second
+    process gets :class:`~safe_pilco.errors.RunDirectoryError` naming the directory and the
+    owner's pid, having changed nothing in the directory.
+
+    Example:
+        >>> import tempfile
+        >>> with tempfile.TemporaryDirectory() as d, RunLock(d):
+        ...     pass
+    """
+
+    FILENAME = "owner.lock"
+
+    def __init__(self, root: Path | str) -> None:
+        self.root = Path(root)
+        self._fd: int | None = None
+
+    @property
+    def path(self) -> Path:
+        return self.root / self.FILENAME
+
+    def owner(self) -> str:
+        """The pid recorded by the current (or last) owner, or ``"unknown"``."""
+        try:
+            return self.path.read_text().strip() or "unknown"
+        except OSError:
+            return "unknown"
+
+    def acquire(self) -> RunLock:
+        if self._fd is not None:
+            raise RuntimeError(f"{self.root}: this RunLock is held already")
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            os.close(fd)
+            if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                raise RunDirectoryError(
+                    f"{self.root}: in use by another safe-pilco process (pid {self.owner()}); "
+                    "wait for it to finish or stop it first"
+                ) from None
+            raise
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        self._fd = fd
+        return self
+
+    def release(self) -> None:
+        if self._fd is not None:
+            fd, self._fd = self._fd, None
+            os.close(fd)  # closing the descriptor releases the flock
+
+    def __enter__(self) -> RunLock:
+        return self.acquire()
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.release()

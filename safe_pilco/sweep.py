@@ -350,10 +350,6 @@ def _tail(text: str, lines: int = 6, chars: int = 1500) -> str:
     return "\n".join(text.rstrip().splitlines()[-lines:])[-chars:]
 
 
-def _same_config(saved: dict[str, Any], config: dict[str, Any]) -> bool:
-    return _without_threads(saved) == _without_threads(config) and saved["seed"] == config["seed"]
-
-
 def execute_member(run_dir: str, config: dict[str, Any], log_path: str) -> dict[str, Any]:
     """Run (or continue) one member; never raises. Used by every backend, in the worker.
 
@@ -364,6 +360,7 @@ def execute_member(run_dir: str, config: dict[str, Any], log_path: str) -> dict[
     import fcntl  # POSIX only, like the rest of the run-directory code
 
     from .loop import read_run_config, run_experiment
+    from .runs import first_difference
 
     t0 = time.perf_counter()
     path = Path(run_dir)
@@ -376,10 +373,15 @@ def execute_member(run_dir: str, config: dict[str, Any], log_path: str) -> dict[
                 status, error = "done", ""  # finished meanwhile by another process
             else:
                 if path.joinpath("config.toml").exists():
+                    # A member continues with the threads it started with (the sweep's --threads
+                    # may differ between invocations; the loop resumes only an equal config).
                     saved = read_run_config(path)
-                    if not _same_config(saved, config):
+                    config = dict(config, threads=saved["threads"])
+                    diff = first_difference(saved, config)
+                    if diff is not None:
                         raise SweepError(
-                            f"{path}: its config.toml differs from this sweep member's configuration"
+                            f"{path}: its config.toml differs from this sweep member's "
+                            f"configuration in {diff[0]} (saved {diff[1]!r}, member {diff[2]!r})"
                         )
                 run_experiment(config, path, progress=lambda m: log.write(m + "\n"))
                 status, error = "done", ""

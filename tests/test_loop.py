@@ -286,13 +286,13 @@ def test_auto_model_switches_to_the_sparse_gp_and_resumes_it(tmp_path: Path) -> 
     rows = read_metrics(tmp_path / "run")
     assert [r["model_type"] for r in rows] == ["", "", "exact", "sparse-8"]
     model = load_npz(tmp_path / "run" / "checkpoint" / "model.npz")
-    assert model["inducing"].shape == (8, 3)  # (M, state + action)
+    assert model["_inducing"].shape == (8, 3)  # (M, state + action)
     from safe_pilco.loop import load_run
     from safe_pilco.models import SparseMGPR
 
     loop = load_run(tmp_path / "run")
     assert isinstance(loop.model, SparseMGPR)
-    np.testing.assert_array_equal(loop.model.inducing.detach().numpy(), model["inducing"])
+    np.testing.assert_array_equal(loop.model.inducing.detach().numpy(), model["_inducing"])
 
 
 def test_batched_policy_restarts_run_in_the_loop(tmp_path: Path) -> None:
@@ -373,3 +373,32 @@ def test_the_kernel_is_loaded_with_announcement_before_the_first_policy_search(
     events.clear()
     resume_experiment(tmp_path / "run", progress=messages.append)
     assert events == []
+
+
+def test_a_noise_variance_at_its_floor_is_saved_and_restored(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A fit can end with σ²_n exactly at model.noise_floor (exp of the raw parameter
+    underflows); the checkpoint of such a run must restore, and give the same model back."""
+    import torch
+
+    from safe_pilco.loop import load_run
+
+    real_fit = MGPR.fit
+
+    def fit_to_the_floor(self, *args, **kwargs):
+        result = real_fit(self, *args, **kwargs)
+        with torch.no_grad():
+            self._raw_noise[0] = -800.0  # exp(-800) == 0: σ²_n == noise_floor exactly
+        return result
+
+    monkeypatch.setattr(MGPR, "fit", fit_to_the_floor)
+    run_experiment(tiny_config(), tmp_path / "run", progress=lambda _m: None)
+    monkeypatch.undo()
+    loop = load_run(tmp_path / "run")
+    floor = loop.config["model"]["noise_floor"]
+    assert float(loop.model.noise_variance.detach()[0]) == floor
+    saved = load_npz(tmp_path / "run" / "checkpoint" / "model.npz")
+    np.testing.assert_array_equal(
+        loop.model.parameter_state()["_raw_noise"].numpy(), saved["_raw_noise"]
+    )

@@ -203,14 +203,101 @@ def test_single_npy_array_is_not_an_npz(tmp_path: Path) -> None:
         load_npz(path)
 
 
-def test_a_checkpoint_of_the_first_format_still_loads(tmp_path: Path) -> None:
-    """Run directories written before state.json had its own checksum stay resumable."""
+@pytest.mark.parametrize(
+    "downgrade",
+    ["remove_both", "remove_checksum", "claim_format_1", "claim_format_2_without_checksum"],
+)
+def test_a_state_without_its_checksum_is_refused_not_read_as_an_older_format(
+    tmp_path: Path, downgrade: str
+) -> None:
+    """Deleting ``format`` and ``state_sha256`` (or claiming an older format) must not skip the
+    checksum: the edited generation is refused, the previous one used, and with none left the
+    read fails naming the file."""
     run = RunDirectory(tmp_path)
     _write_generation(run, 1)
+    _write_generation(run, 2)
     path = run.checkpoint_dir / "state.json"
     state = json.loads(path.read_text())
-    del state["format"], state["state_sha256"]
+    state["rows"].append({"episode": 99})  # the edit that the checksum would have caught
+    if downgrade == "remove_both":
+        del state["format"], state["state_sha256"]
+    elif downgrade == "remove_checksum":
+        del state["state_sha256"]
+    elif downgrade == "claim_format_1":
+        state["format"] = 1
+        state["state_sha256"] = runs._state_digest(state)
+    else:
+        state["format"] = 2
+        del state["state_sha256"]
     path.write_text(json.dumps(state))
+    with pytest.warns(CheckpointWarning, match=r"checkpoint/state\.json: refused"):
+        assert _gen_of(run.read_checkpoint()) == 1
+    shutil.rmtree(run.previous_checkpoint_dir)
+    with pytest.raises(ValueError, match=r"no usable checkpoint: .*state\.json: refused"):
+        run.read_checkpoint()
+
+
+def test_a_checkpoint_of_format_2_is_still_read(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Checksummed checkpoints of the previous format stay readable."""
+    monkeypatch.setattr(runs, "CHECKPOINT_FORMAT", 2)
+    run = RunDirectory(tmp_path)
+    _write_generation(run, 1)
+    monkeypatch.undo()
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert _gen_of(run.read_checkpoint()) == 1
+
+
+def test_a_generation_the_caller_cannot_use_falls_back(tmp_path: Path) -> None:
+    run = RunDirectory(tmp_path)
+    _write_generation(run, 1)
+    _write_generation(run, 2)
+
+    def use(state, arrays):
+        if state["gen"] == 2:
+            raise ValueError("episodes/001.npz: does not match its checksum")
+        return state["gen"]
+
+    with pytest.warns(CheckpointWarning, match=r"episodes/001\.npz.*checkpoint\.prev"):
+        assert run.read_checkpoint(use) == 1
+
+
+def test_first_difference_names_the_first_differing_key_path() -> None:
+    a = {"name": "x", "seed": 1, "model": {"maxiter": 10, "floor": 1.0}, "c": [{"r": 1}]}
+    assert runs.first_difference(a, a) is None
+    assert runs.first_difference(a, {**a, "seed": 2}) == ("seed", 1, 2)
+    assert runs.first_difference(a, {**a, "model": {"maxiter": 10, "floor": 1}}) is None
+    assert runs.first_difference(a, {**a, "model": {"maxiter": 11, "floor": 2.0}}) == (
+        "model.maxiter",
+        10,
+        11,
+    )
+    assert runs.first_difference(a, {**a, "c": [{"r": 2}]}) == ("c[0].r", 1, 2)
+    assert runs.first_difference(a, {**a, "c": []}) == ("c", [{"r": 1}], [])
+    assert runs.first_difference({"b": True}, {"b": 1}) == ("b", True, 1)
+    assert runs.first_difference(a, {**a, "new": 1}) == ("new", "<absent>", 1)
+
+
+def test_the_run_lock_is_exclusive_and_released_by_process_death(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    from safe_pilco.errors import RunDirectoryError
+
+    holder = subprocess.Popen(
+        [sys.executable, "-c",
+         "import sys, time; from safe_pilco.runs import RunLock; "
+         f"RunLock({str(tmp_path)!r}).acquire(); print('held', flush=True); time.sleep(600)"],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(RunDirectoryError, match=rf"in use by another .* \(pid {holder.pid}\)"):
+            runs.RunLock(tmp_path).acquire()
+    finally:
+        holder.kill()  # SIGKILL: no clean-up runs in the holder
+        holder.wait()
+    with runs.RunLock(tmp_path) as lock:
+        assert lock.owner() == str(os.getpid())

@@ -260,6 +260,47 @@ class MGPR(nn.Module):
                 self._raw_noise.copy_((sn2 - self.noise_floor).log())
         self._cache_key = None
 
+    def parameter_state(self) -> dict[str, Tensor]:
+        """The unconstrained parameters exactly as stored (detached copies), by name.
+
+        Unlike the constrained :attr:`lengthscales`, :attr:`signal_variance` and
+        :attr:`noise_variance` (``exp`` of the stored logs, whose ``log`` need not give the same
+        bits back, and which cannot express a noise at exactly its floor), these round-trip
+        bit for bit through :meth:`load_parameter_state`: what fitting produces, loading accepts.
+        For :class:`SparseMGPR` they include the inducing inputs.
+
+        Example:
+            >>> import torch
+            >>> gp = MGPR(torch.randn(5, 2, dtype=torch.float64), torch.randn(5, 1, dtype=torch.float64))
+            >>> copy = MGPR(gp.X, gp.Y)
+            >>> copy.load_parameter_state(gp.parameter_state())
+            >>> bool(torch.equal(copy.lengthscales, gp.lengthscales))
+            True
+        """
+        return {name: p.detach().clone() for name, p in self.named_parameters()}
+
+    def load_parameter_state(self, state: dict[str, Tensor]) -> None:
+        """Set the parameters from :meth:`parameter_state` (shapes must match this model's).
+
+        Raises :class:`ValueError` naming the parameter when one is missing, unknown, of another
+        shape, or NaN (``-inf`` is allowed: a noise variance exactly at its floor).
+        """
+        own = dict(self.named_parameters())
+        if set(state) != set(own):
+            raise ValueError(f"state: expected the parameters {sorted(own)}, got {sorted(state)}")
+        with torch.no_grad():
+            for name, param in own.items():
+                value = torch.as_tensor(state[name])
+                if value.shape != param.shape:
+                    raise ValueError(
+                        f"state[{name!r}]: expected shape {tuple(param.shape)}, got "
+                        f"{tuple(value.shape)}"
+                    )
+                if bool(torch.isnan(value).any()) or bool((value == math.inf).any()):
+                    raise ValueError(f"state[{name!r}]: NaN or +inf values")
+                param.copy_(value.to(param))
+        self._cache_key = None
+
     # ------------------------------------------------------------------------- factorisation
     def _state_key(self) -> tuple:
         tensors = (

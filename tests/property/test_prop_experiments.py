@@ -18,6 +18,10 @@ from hypothesis import strategies as st
 from safe_pilco.experiments import (
     BUILTIN,
     DEFAULTS,
+    INT_BOUNDS,
+    MAX_EXACT_DATA,
+    MAX_MODEL_DATA,
+    MAX_TRANSITIONS,
     ConfigError,
     _merge,
     apply_overrides,
@@ -40,8 +44,16 @@ def _leaf_keys(table: dict, prefix: str = "") -> list[str]:
 KEYS = _leaf_keys(DEFAULTS)
 BASES = ["mountain-car", "linear-cars", "pendulum-swingup"]
 
+#: The documented upper bounds and one past each (issue 21): at a bound a key is accepted, or
+#: rejected by a total (e.g. MAX_TRANSITIONS) with a message that still names the key.
+BOUNDS = sorted(
+    {high + d for _low, high, _note in INT_BOUNDS.values() for d in (0, 1)}
+    | {b + d for b in (MAX_EXACT_DATA, MAX_MODEL_DATA, MAX_TRANSITIONS) for d in (0, 1)}
+)
+
 scalars = st.one_of(
     st.integers(-(2**40), 2**40),
+    st.sampled_from(BOUNDS),
     st.sampled_from([0, 1, 2, -1, 3]),
     st.floats(allow_nan=True, allow_infinity=True),
     st.sampled_from([0.0, 0.5, 1.0, 1e-9, math.inf, -math.inf, math.nan]),
