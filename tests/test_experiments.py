@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import re
@@ -102,34 +103,59 @@ def test_ragged_cost_weights_are_a_config_error_naming_the_key() -> None:
         load_experiment("mountain-car", ["cost.weights=[[0.0], [0.0, 0.0]]"])
 
 
-@pytest.mark.parametrize("name", sorted(BUILTIN))
-def test_every_experiment_runs_a_short_version_end_to_end(name: str, tmp_path: Path) -> None:
-    """A short version of each built-in (the full ones are the `slow` end-to-end runs)."""
-    if name == "safe-swimmer":
-        pytest.importorskip("mujoco", reason="the swimmer needs the optional extra [mujoco]")
+#: The short version of every built-in experiment (the full ones are the `slow` runs).
+SHORT = [
+    "horizon=4",
+    "random_rollouts=1",
+    "iterations=1",
+    "controller.num_basis=3",
+    "model.restarts=1",
+    "model.maxiter=5",
+    "policy.maxiter=2",
+    "policy.initial_restarts=1",
+    "threads=1",
+]
+#: Metrics of the short runs as recorded before the package's redesign (one file, written once
+#: by ``python tests/test_experiments.py --record``; never regenerated to make a test pass),
+#: per computation path: "torch" or "fused-<row-pass ISA>".
+RECORDED = Path(__file__).parent / "data" / "short_run_metrics.json"
+#: metrics.csv columns that measure time (they differ between identical runs).
+TIMING = ("model_seconds", "policy_seconds", "rollout_seconds")
+
+
+def computation_path() -> str:
+    from safe_pilco.moments import fused
+
+    isa = fused.kernel_isa()
+    return "torch" if isa is None else f"fused-{isa}"
+
+
+def short_run_metrics(name: str, run_dir: Path) -> list[dict[str, str]]:
+    """metrics.csv of the short run of ``name`` (timing columns removed)."""
     from safe_pilco.loop import run_experiment
     from safe_pilco.runs import read_metrics
 
-    short = [
-        "horizon=4",
-        "random_rollouts=1",
-        "iterations=1",
-        "controller.num_basis=3",
-        "model.restarts=1",
-        "model.maxiter=5",
-        "policy.maxiter=2",
-        "policy.initial_restarts=1",
-        "threads=1",
-    ]
-    config = load_experiment(name, short)
-    rows = run_experiment(config, tmp_path / "run", progress=lambda _m: None)
-    assert len(rows) == 2 and rows[0]["kind"] == "random"
-    metrics = read_metrics(tmp_path / "run")
-    assert len(metrics) == 2
-    assert rows[1]["kind"] in ("learned", "rejected")
-    if rows[1]["kind"] == "learned":
+    run_experiment(load_experiment(name, SHORT), run_dir, progress=lambda _m: None)
+    return [{k: v for k, v in r.items() if k not in TIMING} for r in read_metrics(run_dir)]
+
+
+@pytest.mark.parametrize("name", sorted(BUILTIN))
+def test_every_experiment_runs_a_short_version_end_to_end(name: str, tmp_path: Path) -> None:
+    """A short version of each built-in runs, and gives the metrics recorded before the
+    redesign, bit for bit (where that computation path was recorded)."""
+    if name == "safe-swimmer":
+        pytest.importorskip("mujoco", reason="the swimmer needs the optional extra [mujoco]")
+    metrics = short_run_metrics(name, tmp_path / "run")
+    assert len(metrics) == 2 and metrics[0]["kind"] == "random"
+    assert metrics[1]["kind"] in ("learned", "rejected")
+    if metrics[1]["kind"] == "learned":
         assert 1 <= int(metrics[1]["steps"]) <= 4
         assert math.isfinite(float(metrics[1]["realised_cost"]))
+    recorded = json.loads(RECORDED.read_text())
+    path = computation_path()
+    if path not in recorded:
+        pytest.skip(f"no metrics recorded for the {path} path (recorded: {sorted(recorded)})")
+    assert metrics == recorded[path][name]
 
 
 # ----------------------------------------------------------------- bounds on sizes (issue 21)
@@ -349,3 +375,18 @@ def test_read_toml_reads_a_table(tmp_path: Path) -> None:
 def test_an_empty_override_key_is_named(override: str, message: str) -> None:
     with pytest.raises(ConfigError, match=message):
         load_experiment("mountain-car", [override])
+
+
+if __name__ == "__main__":  # python tests/test_experiments.py --record (adds this machine's path)
+    import sys
+    import tempfile
+
+    if sys.argv[1:] != ["--record"]:
+        sys.exit("usage: python tests/test_experiments.py --record")
+    data = json.loads(RECORDED.read_text()) if RECORDED.exists() else {}
+    path = computation_path()
+    with tempfile.TemporaryDirectory() as tmp:
+        data[path] = {n: short_run_metrics(n, Path(tmp) / n) for n in sorted(BUILTIN)}
+    RECORDED.parent.mkdir(exist_ok=True)
+    RECORDED.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n")
+    print(f"{RECORDED}: recorded the {path} path")
