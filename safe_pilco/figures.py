@@ -44,9 +44,7 @@ import copy
 import functools
 import json
 import math
-import shutil
 import sys
-import tempfile
 import tomllib
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -1290,32 +1288,19 @@ def _float_or_nan(value: Any) -> float:
 
 # ---------------------------------------------------------------------------- 7 model check
 def _restored_loop(run: Run) -> Any:
-    """``load_run`` on a temporary copy of the run's config, checkpoint and episodes.
-
-    ``load_run`` rewrites ``metrics.csv``, ``decisions.jsonl`` and ``data.npz`` of the directory
-    it restores (and could race with a loop still writing it), so it never sees the original.
-    """
+    """``load_run`` of the run (it only reads, so the run may be in progress meanwhile)."""
     from .loop import load_run
 
     run.require("config.toml")
     run.require("checkpoint/state.json")
-    with tempfile.TemporaryDirectory(prefix="safe_pilco_fig_") as tmp:
-        copy = Path(tmp) / "run"
-        copy.mkdir()
-        shutil.copy2(run.root / "config.toml", copy / "config.toml")
-        shutil.copytree(run.root / "checkpoint", copy / "checkpoint")
-        if (run.root / "checkpoint.prev").is_dir():  # the fallback generation
-            shutil.copytree(run.root / "checkpoint.prev", copy / "checkpoint.prev")
-        if (run.root / "episodes").is_dir():
-            shutil.copytree(run.root / "episodes", copy / "episodes")
-        try:
-            return load_run(copy)
-        except ValueError as exc:
-            raise FigureDataError(
-                f"{run.root}: the checkpoint cannot be restored ({exc})",
-                run_dir=run.root,
-                missing="checkpoint/",
-            ) from exc
+    try:
+        return load_run(run.root)
+    except ValueError as exc:
+        raise FigureDataError(
+            f"{run.root}: the checkpoint cannot be restored ({exc})",
+            run_dir=run.root,
+            missing="checkpoint/",
+        ) from exc
 
 
 @_with_style
