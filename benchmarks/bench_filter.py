@@ -55,12 +55,12 @@ def main() -> None:
     import safe_pilco_envs  # noqa: F401
     import torch
 
-    from safe_pilco.constraints import EllipsoidObstacle
-    from safe_pilco.features import StateFeatures
-    from safe_pilco.filters import SafetyFilter
+    from safe_pilco.experiment.rollout import random_policy, rollout, training_pairs
     from safe_pilco.models import MGPR
-    from safe_pilco.mpc import GPMPC
-    from safe_pilco.rollout import random_policy, rollout, training_pairs
+    from safe_pilco.policy.features import StateFeatures
+    from safe_pilco.safety.constraints import EllipsoidObstacle
+    from safe_pilco.safety.filter import SafetyFilter
+    from safe_pilco.safety.mpc import GPMPC
     from safe_pilco.transforms import StateNormalizer
 
     torch.set_num_threads(args.threads)

@@ -66,8 +66,8 @@ def build_pilco(
     import torch
 
     from safe_pilco import MGPR, PILCO, RBFController, SaturatingCost
-    from safe_pilco.features import StateFeatures
     from safe_pilco.models import SparseMGPR
+    from safe_pilco.policy.features import StateFeatures
 
     gen = torch.Generator().manual_seed(0)
     D, F = state_dim, 1

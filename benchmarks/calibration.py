@@ -5,7 +5,7 @@
 For each run directory (a finished or interrupted run with constraints), the last learned model
 and controller are restored; the per-step violation probabilities predicted by moment matching
 are compared with the frequencies in ``--samples`` trajectories drawn from the same model
-(:mod:`safe_pilco.calibration`). Prints a table and writes JSON.
+(:mod:`safe_pilco.safety.calibration`). Prints a table and writes JSON.
 """
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ from pathlib import Path
 
 import torch
 
-from safe_pilco.calibration import violation_calibration
-from safe_pilco.loop import load_run, pilco_of
+from safe_pilco.experiment.loop import load_run
+from safe_pilco.safety.calibration import violation_calibration
 
 
 def main() -> None:
@@ -40,7 +40,7 @@ def main() -> None:
         if not loop.constraints:
             raise SystemExit(f"{run_dir}: the run has no constraints to calibrate")
         result = violation_calibration(
-            pilco_of(loop), loop.constraints, args.samples, to_raw=loop.normalizer
+            loop.pilco(), loop.constraints, args.samples, to_raw=loop.normalizer
         )
         worst = int(result.predicted.argmax())
         se = float(result.standard_error.flatten()[worst])

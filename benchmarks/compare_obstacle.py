@@ -31,7 +31,7 @@ def label(config: dict) -> str:
 
 
 def summarise(run_dirs: list[Path], learned: int | None = None) -> list[dict]:
-    from safe_pilco.runs import read_metrics
+    from safe_pilco.experiment.run_directory import read_metrics
 
     groups: dict[str, list[tuple[int, list[dict]]]] = {}
     for d in run_dirs:

@@ -11,7 +11,7 @@ relative error per output pair; it also compares the step-1 covariance of the th
 
     python benchmarks/precision.py [--run RUN_DIR] [--n 100] [--dps 40] [--out FILE]
 
-``--run`` restores a run directory's problem (``safe_pilco.loop.load_run`` / ``pilco_of``: its
+``--run`` restores a run directory's problem (``safe_pilco.experiment.loop.load_run`` / ``LearningLoop.pilco``: its
 GP, controller and initial state); without it the problem is ``bench_propagation.py``'s synthetic
 one with ``--n`` transitions. The mpmath pass costs about 0.25 s per 1000 entries (about 50 s
 for n = 200). Prints a table and writes JSON (default ``benchmarks/results/precision.json``).
@@ -125,11 +125,11 @@ def main() -> None:
 
     torch.set_num_threads(args.threads)
     if args.run is not None:
-        from safe_pilco.experiments import ConfigError
-        from safe_pilco.loop import load_run, pilco_of
+        from safe_pilco.experiment.config import ConfigError
+        from safe_pilco.experiment.loop import load_run
 
         try:
-            pilco = pilco_of(load_run(args.run))
+            pilco = load_run(args.run).pilco()
         except (ConfigError, ValueError) as exc:
             parser.error(f"--run: {exc}")
         problem = f"run {args.run}"

@@ -1,4 +1,4 @@
-"""Scripts that make the paper figures from run directories (see :mod:`safe_pilco.figures`).
+"""Scripts that make the paper figures from run directories.
 
 ``make_all.py RUNS_FOLDER --out DIR`` makes every figure the runs in a folder support (the same as
 ``safe-pilco figures RUNS_FOLDER --out DIR``); one script per figure makes just that one:
@@ -11,8 +11,12 @@
 ``calibration.py``          reliability diagram of the predicted violation probabilities
 ``rejections.py``           candidate risks, rejected candidates and λ over the iterations
 ``model_check.py``          GP one-step predictions of the held-out last episode
+``sweep_summary.py``        a sweep's ``summary.csv``: median and IQR per grid cell
 ==========================  ==============================================================
 
-Run them as ``python paper_figs/NAME.py ...`` or ``python -m paper_figs.NAME ...`` (``--help``
-lists the options).
+Each script has its own command line and calls its figure function from
+:mod:`safe_pilco.plotting` (one module per figure in :mod:`safe_pilco.plotting.figures`), which
+is where the drawing code lives so that ``safe-pilco figures`` works from an installed wheel (see
+that package's docstring). Run them as ``python paper_figs/NAME.py ...`` or
+``python -m paper_figs.NAME ...`` (``--help`` lists the options).
 """

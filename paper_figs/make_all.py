@@ -13,10 +13,11 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from safe_pilco.figures import add_figure_arguments, run_figures_command
+from safe_pilco.cli import add_figure_arguments, run_figures_command
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Make the figures from the command line ``argv``; returns the exit status."""
     parser = argparse.ArgumentParser(
         prog="make_all.py", description="Make every figure for the runs in a folder."
     )

@@ -1,8 +1,12 @@
 """Safe-PILCO's candidate risks, rejected candidates and penalty λ over the iterations.
 
     python paper_figs/rejections.py RUN_DIR... [--out DIR]
+        [--stem NAME] [--format png pdf] [--dpi 150]
 
-See :func:`safe_pilco.figures.figure_script` for the options (``--help``).
+Draws :func:`safe_pilco.plotting.rejections` over all the runs given (one colour per seed): run
+directories, or folders of run directories. Writes ``--out/STEM.FORMAT`` (default stem
+``NAME_rejections``, NAME the first run's configuration name). Exit status 1, saying which file or
+key is missing, when the runs lack the figure's data.
 """
 
 from __future__ import annotations
@@ -10,11 +14,30 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 
-from safe_pilco.figures import figure_script
+from safe_pilco.cli import add_figure_output_arguments, figure_script_parser
+from safe_pilco.plotting import FigureDataError, Run, find_runs, rejections, save_figure
+
+NAME = "rejections"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    return figure_script("rejections", argv)
+    """Make the figure from the command line ``argv``; returns the exit status."""
+    parser = figure_script_parser(NAME)
+    parser.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
+    add_figure_output_arguments(parser, NAME)
+    args = parser.parse_args(argv)
+    try:
+        runs = find_runs(args.run_dirs)
+        if not runs:
+            raise FigureDataError(f"no run directory (with config.toml) in {args.run_dirs}")
+        result = rejections(runs)
+        stem = args.stem or f"{Run(runs[0]).name}_{NAME}"
+    except FigureDataError as exc:
+        print(f"{NAME}.py: {exc}", file=sys.stderr)
+        return 1
+    for path in save_figure(result.figure, args.out, stem, formats=args.formats, dpi=args.dpi):
+        print(f"wrote {path}")
+    return 0
 
 
 if __name__ == "__main__":

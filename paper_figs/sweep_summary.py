@@ -89,6 +89,7 @@ def plot_summary(path: Path | str) -> tuple[Figure, dict[str, Any]]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Draw the summary of the command line ``argv``'s sweep; returns the exit status."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("sweep", help="a sweep folder (with summary.csv) or a summary.csv")
     parser.add_argument("--out", default=None, help="output folder (default: the sweep folder)")

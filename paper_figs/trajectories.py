@@ -1,8 +1,13 @@
 """x–y trajectories over the obstacles / unsafe regions with the predicted 2σ ellipses.
 
-    python paper_figs/trajectories.py RUN_DIR... [--out DIR]
+    python paper_figs/trajectories.py RUN_DIR... [--out DIR] [--episode N]
+        [--stem NAME] [--format png pdf] [--dpi 150]
 
-See :func:`safe_pilco.figures.figure_script` for the options (``--help``).
+Draws :func:`safe_pilco.plotting.trajectories` of the first run given (``--episode``: the planned
+trajectory drawn, default the last learned one): run directories, or folders of run directories.
+Writes ``--out/STEM.FORMAT`` (default stem ``NAME_trajectories``, NAME the first run's
+configuration name). Exit status 1, saying which file or key is missing, when the runs lack the
+figure's data.
 """
 
 from __future__ import annotations
@@ -10,11 +15,31 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 
-from safe_pilco.figures import figure_script
+from safe_pilco.cli import add_figure_output_arguments, figure_script_parser
+from safe_pilco.plotting import FigureDataError, Run, find_runs, save_figure, trajectories
+
+NAME = "trajectories"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    return figure_script("trajectories", argv)
+    """Make the figure from the command line ``argv``; returns the exit status."""
+    parser = figure_script_parser(NAME)
+    parser.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
+    add_figure_output_arguments(parser, NAME)
+    parser.add_argument("--episode", type=int, help="default: the last learned episode")
+    args = parser.parse_args(argv)
+    try:
+        runs = find_runs(args.run_dirs)
+        if not runs:
+            raise FigureDataError(f"no run directory (with config.toml) in {args.run_dirs}")
+        result = trajectories(runs[0], episode=args.episode)
+        stem = args.stem or f"{Run(runs[0]).name}_{NAME}"
+    except FigureDataError as exc:
+        print(f"{NAME}.py: {exc}", file=sys.stderr)
+        return 1
+    for path in save_figure(result.figure, args.out, stem, formats=args.formats, dpi=args.dpi):
+        print(f"wrote {path}")
+    return 0
 
 
 if __name__ == "__main__":

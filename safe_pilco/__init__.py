@@ -1,15 +1,26 @@
 """safe_pilco: PILCO and Safe-PILCO — data-efficient, safe model-based RL in PyTorch."""
 
-from .constraints import BoxConstraint, Constraint, EllipsoidObstacle, HalfspaceConstraint
-from .controllers import Controller, LinearController, RBFController
-from .costs import Cost, CostSum, QuadraticCost, SaturatingCost
 from .errors import NumericalError
 from .models import MGPR, FitResult
 from .pilco import PILCO, PolicyResult, propagate_step
+from .policy.controllers import Controller, LinearController, RBFController
+from .policy.costs import Cost, CostSum, QuadraticCost, SaturatingCost
+from .safety import (
+    GPMPC,
+    BoxConstraint,
+    Constraint,
+    EllipsoidObstacle,
+    FilteredPolicy,
+    HalfspaceConstraint,
+    RiskEstimator,
+    SafePILCO,
+    SafetyFilter,
+)
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "GPMPC",
     "MGPR",
     "PILCO",
     "BoxConstraint",
@@ -18,6 +29,7 @@ __all__ = [
     "Cost",
     "CostSum",
     "EllipsoidObstacle",
+    "FilteredPolicy",
     "FitResult",
     "HalfspaceConstraint",
     "LinearController",
@@ -25,6 +37,9 @@ __all__ = [
     "PolicyResult",
     "QuadraticCost",
     "RBFController",
+    "RiskEstimator",
+    "SafePILCO",
+    "SafetyFilter",
     "SaturatingCost",
     "__version__",
     "propagate_step",

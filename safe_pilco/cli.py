@@ -3,16 +3,27 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import traceback
 import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import TextIO
+from typing import Any, TextIO
 
-from .figures import add_figures_command
-from .sweep import add_sweep_commands
+from .plotting import FIGURES, find_runs, make_figures
+from .sweep import (
+    BACKENDS,
+    SPEC_FILE,
+    SUMMARY_FILE,
+    SweepSpec,
+    format_summary,
+    parse_grid,
+    parse_seeds,
+    run_sweep,
+    summarize,
+)
 
 DEFAULT_EXPERIMENT = "mountain-car"
 #: Environment variable that makes the command show tracebacks (like ``--debug``).
@@ -32,8 +43,8 @@ def _summary(rows: list[dict], out: Path) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from .experiments import ConfigError, load_experiment
-    from .loop import run_experiment
+    from .experiment.config import ConfigError, load_experiment
+    from .experiment.loop import run_experiment
 
     overrides = list(args.set or [])
     if args.seed is not None:
@@ -49,7 +60,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _resume(args: argparse.Namespace) -> int:
-    from .loop import resume_experiment
+    from .experiment.loop import resume_experiment
 
     args.resumable = args.run_dir
     rows = resume_experiment(args.run_dir)
@@ -58,7 +69,7 @@ def _resume(args: argparse.Namespace) -> int:
 
 
 def _list(_args: argparse.Namespace) -> int:
-    from .experiments import BUILTIN, list_experiments
+    from .experiment.config import BUILTIN, list_experiments
 
     for name in list_experiments():
         cfg = BUILTIN[name]
@@ -83,7 +94,177 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
+# ------------------------------------------------------------------------------- figures
+def add_figure_arguments(parser: argparse.ArgumentParser, *, metavar: str = "RUN_DIR") -> None:
+    """The arguments of ``safe-pilco figures`` (and ``paper_figs/make_all.py``)."""
+    parser.add_argument(
+        "run_dirs",
+        nargs="+",
+        metavar=metavar,
+        help="run directories, or folders of run directories (those with a config.toml)",
+    )
+    parser.add_argument("--out", default="figures", help="output folder (default: figures)")
+    parser.add_argument(
+        "--only",
+        nargs="+",
+        choices=FIGURES,
+        metavar="NAME",
+        help=f"only these figures: {', '.join(FIGURES)}",
+    )
+    parser.add_argument(
+        "--format",
+        dest="formats",
+        nargs="+",
+        default=["png", "pdf"],
+        choices=["png", "pdf", "svg"],
+        help="file formats (default: png pdf)",
+    )
+    parser.add_argument(
+        "--dpi", type=int, default=150, help="resolution of PNG files (default 150)"
+    )
+    parser.add_argument(
+        "--episode", type=int, help="episode of the prediction and trajectories figures"
+    )
+
+
+def _add_figures_command(subparsers: Any) -> argparse.ArgumentParser:
+    """Register ``figures RUN_DIR... [--out DIR] [--only NAME ...]`` (``safe-pilco figures``)."""
+    parser = subparsers.add_parser(
+        "figures",
+        help="make the paper figures (PNG, PDF) from run directories",
+        description="Make the figures of run directories (grouped by their configuration "
+        "name) as GROUP_FIGURE.png/.pdf; figures whose inputs are missing are skipped, saying "
+        "which file is missing.",
+    )
+    add_figure_arguments(parser)
+    parser.set_defaults(func=run_figures_command)
+    return parser
+
+
+def run_figures_command(args: argparse.Namespace, *, prog: str = "safe-pilco figures") -> int:
+    """Run ``figures``: 0 when every ``--only`` figure was made at least once (without
+    ``--only``: when any figure was made), else 1. Skipped figures are reported on stderr."""
+
+    def say(message: str) -> None:
+        if message.startswith("skip"):
+            print(f"{prog}: {message}", file=sys.stderr)
+        else:
+            print(message)
+
+    runs = find_runs(args.run_dirs)
+    if not runs:
+        say(f"skipped everything: no run directory (with config.toml) in {args.run_dirs}")
+        return 1
+    report = make_figures(
+        runs,
+        args.out,
+        only=args.only,
+        formats=args.formats,
+        dpi=args.dpi,
+        episode=args.episode,
+        say=say,
+    )
+    print(
+        f"{len(report.made)} figure(s), {len(report.paths)} file(s) in {args.out}; "
+        f"{len(report.skipped)} skipped"
+    )
+    if args.only:
+        made = {figure for figure, _group in report.made}
+        return 0 if all(w in made for w in args.only) else 1
+    return 0 if report.made else 1
+
+
+def figure_script_parser(name: str) -> argparse.ArgumentParser:
+    """The parser of the one-figure script ``paper_figs/NAME.py``; the script adds its inputs,
+    then :func:`add_figure_output_arguments` (and ``--episode`` where the figure has one)."""
+    return argparse.ArgumentParser(prog=f"{name}.py", description=f"Make the {name} figure.")
+
+
+def add_figure_output_arguments(parser: argparse.ArgumentParser, name: str) -> None:
+    """The output options of a one-figure script: ``--out``, ``--stem``, ``--format``, ``--dpi``."""
+    parser.add_argument("--out", default="figures", help="output folder (default: figures)")
+    parser.add_argument("--stem", help=f"file name without extension (default: GROUP_{name})")
+    parser.add_argument("--format", dest="formats", nargs="+", default=["png", "pdf"])
+    parser.add_argument("--dpi", type=int, default=150)
+
+
+# -------------------------------------------------------------------------------- sweeps
+def _add_sweep_commands(subparsers: Any) -> None:
+    """The ``sweep`` and ``summarize`` sub-commands of ``safe-pilco``."""
+    p = subparsers.add_parser(
+        "sweep",
+        help="run an experiment over seeds and a grid of settings (resumable)",
+        description="Run EXPERIMENT for every grid cell × seed as run directories under --out; "
+        "re-running the same command skips finished members and resumes interrupted ones.",
+    )
+    p.add_argument("experiment", help="a built-in name or a TOML file")
+    p.add_argument("--seeds", default="0", help="seeds, e.g. 0-9 or 0,2,5 (default 0)")
+    p.add_argument(
+        "--grid",
+        action="append",
+        default=[],
+        metavar="KEY=V1,V2",
+        help="a grid axis (repeatable; the cartesian product is run), e.g. safety.threshold=0.01,0.05",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a configuration key for every member",
+    )
+    p.add_argument("--workers", type=int, default=1, help="members run at once (default 1)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch threads per member (default: cores // workers)",
+    )
+    p.add_argument("--backend", choices=BACKENDS, default="local", help="default: local")
+    p.add_argument(
+        "--address", help="Ray cluster address (ray backend; default: start a local one)"
+    )
+    p.add_argument("--out", required=True, help="the sweep folder")
+    p.set_defaults(func=_sweep_command)
+    s = subparsers.add_parser(
+        "summarize", help="median and IQR over seeds per grid cell of a sweep (DIR/summary.csv)"
+    )
+    s.add_argument("sweep_dir")
+    s.set_defaults(func=_summarize_command)
+
+
+def _sweep_command(args: argparse.Namespace) -> int:
+    try:
+        result = run_sweep(
+            args.experiment,
+            args.out,
+            seeds=parse_seeds(args.seeds),
+            grid=parse_grid(args.grid),
+            overrides=args.set,
+            workers=args.workers,
+            threads=args.threads,
+            backend=args.backend,
+            address=args.address,
+        )
+    except KeyboardInterrupt:
+        print(f"interrupted: run the same command again to resume the sweep in {args.out}")
+        return 130
+    for row in result.rows:
+        if row["status"] == "failed":
+            print(f"failed: {row['member']}: {row['error'].splitlines()[-1]}")
+    return 0 if result.ok else 1
+
+
+def _summarize_command(args: argparse.Namespace) -> int:
+    entries = summarize(args.sweep_dir)
+    spec = SweepSpec.from_json(json.loads((Path(args.sweep_dir) / SPEC_FILE).read_text()))
+    print(format_summary(entries, [k for k, _ in spec.grid]))
+    print(f"saved {Path(args.sweep_dir) / SUMMARY_FILE}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``safe-pilco``, every sub-command included."""
     parser = argparse.ArgumentParser(
         prog="safe-pilco", description="PILCO and Safe-PILCO: data-efficient, safe model-based RL."
     )
@@ -120,8 +301,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     demo.add_argument("--threads", type=_at_least(1), default=2, help="torch threads (default 2)")
     demo.set_defaults(func=_demo)
-    add_figures_command(sub)
-    add_sweep_commands(sub)
+    _add_figures_command(sub)
+    _add_sweep_commands(sub)
     return parser
 
 
@@ -157,7 +338,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     traceback (unless ``--debug`` or ``SAFE_PILCO_DEBUG=1``): exit 2 for usage, configuration
     and run-directory errors, 130 after Ctrl-C."""
     from .errors import SafePilcoError
-    from .experiments import ConfigError
+    from .experiment.config import ConfigError
 
     args = build_parser().parse_args(argv)
     debug = args.debug or os.environ.get(DEBUG_ENV, "").strip().lower() in ("1", "true", "yes")

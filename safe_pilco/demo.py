@@ -13,11 +13,11 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .controllers import RBFController
-from .costs import SaturatingCost
 from .models import MGPR
 from .moments import fused
 from .pilco import PILCO
+from .policy.controllers import RBFController
+from .policy.costs import SaturatingCost
 
 #: Toy system: a point mass on a line with viscous friction, state (position m, velocity m/s),
 #: force u in [-1, 1] N, mass 1 kg, friction 0.5 N s/m, time step 0.1 s (exact discretisation of

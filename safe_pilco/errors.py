@@ -8,6 +8,8 @@ Errors of the library's own making derive from :class:`SafePilcoError`, so that 
 
 from __future__ import annotations
 
+from pathlib import Path
+
 
 class SafePilcoError(Exception):
     """Base class of the errors safe_pilco raises on purpose."""
@@ -21,3 +23,16 @@ class NumericalError(SafePilcoError, RuntimeError):
 class RunDirectoryError(SafePilcoError, ValueError):
     """A run directory cannot be used as asked: owned by another process, holding another run,
     not a run directory, or with no usable checkpoint. The message names the directory."""
+
+
+class FigureDataError(SafePilcoError):
+    """A figure's input is missing: names the run directory and the missing file or key.
+
+    ``run_dir``: the run directory (``None`` where no run was found at all); ``missing``: the
+    missing file relative to it, or ``FILE:KEY`` for a missing column or array.
+    """
+
+    def __init__(self, message: str, *, run_dir: Path | None = None, missing: str = "") -> None:
+        super().__init__(message)
+        self.run_dir = run_dir
+        self.missing = missing

@@ -14,14 +14,14 @@ import torch
 from torch import Tensor
 
 from ._validation import as_tensor, check_gaussian
-from .controllers import Controller, MomentFn
-from .costs import Cost
 from .errors import NumericalError
-from .features import StateFeatures, select
 from .lockstep import Evaluation, Evaluator, lockstep_lbfgs
 from .models.mgpr import MGPR, FitResult
 from .moments.fused_step import fused_propagate_step, fused_rollout
 from .moments.se import SETerms, se_moment_match_factor
+from .policy.controllers import Controller, MomentFn
+from .policy.costs import Cost
+from .policy.features import StateFeatures, select
 
 logger = logging.getLogger(__name__)
 
@@ -199,13 +199,13 @@ class PILCO:
 
     Args:
         model: the dynamics GP (:class:`~safe_pilco.models.MGPR`).
-        controller: a :class:`~safe_pilco.controllers.Controller` with ``D`` states, ``F`` actions.
-        cost: a :class:`~safe_pilco.costs.Cost` on the ``D``-dim state.
+        controller: a :class:`~safe_pilco.policy.controllers.Controller` with ``D`` states, ``F`` actions.
+        cost: a :class:`~safe_pilco.policy.costs.Cost` on the ``D``-dim state.
         horizon: ``T >= 1`` prediction steps.
         initial_mean: ``(..., D)`` mean(s) of the initial state distribution(s).
         initial_cov: ``(..., D, D)`` covariance(s); leading dims broadcast with ``initial_mean``.
         discount: ``γ ∈ (0, 1]``.
-        features: :class:`~safe_pilco.features.StateFeatures` of the ``D``-dim state (angles as
+        features: :class:`~safe_pilco.policy.features.StateFeatures` of the ``D``-dim state (angles as
             sin/cos); default: controller and model read the state itself.
 
     Without ``features`` the controller has ``D`` inputs and the model ``D + F``; with them,
@@ -401,7 +401,7 @@ class PILCO:
         """Minimise the expected cost over the controller's parameters with L-BFGS.
 
         ``objective`` replaces the default objective (``expected_cost()``), e.g. by a penalised
-        one (:class:`~safe_pilco.safe.SafePILCO`); it returns one value per initial distribution
+        one (:class:`~safe_pilco.safety.SafePILCO`); it returns one value per initial distribution
         ``(...)`` (a scalar is fine), averaged here, and may raise :class:`NumericalError`.
 
         Each restart runs its own L-BFGS (strong-Wolfe line search, at most ``maxiter``

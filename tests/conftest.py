@@ -111,80 +111,12 @@ def make_mgpr():
     return _make_mgpr
 
 
-def _gp0_reference(
-    X: torch.Tensor,
-    Y: torch.Tensor,
-    ell: torch.Tensor,
-    sf2: torch.Tensor,
-    sn2: torch.Tensor,
-    m: torch.Tensor,
-    S: torch.Tensor,
-    *,
-    latent: bool = True,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Naive, loop-based PILCO ``gp0`` from the published formulas (explicit inverses/dets).
-
-    ``X: (n, E)``, ``Y: (n, D)``, ``ell: (D, E)``, ``sf2, sn2: (D,)``, ``m: (E,)``, ``S: (E, E)``.
-    Returns the mean ``(D,)``, covariance ``(D, D)`` (latent f; with ``latent=False`` without
-    the expected posterior variance, as for PILCO's RBF policy) and ``Cov[x, f]: (E, D)``.
-    """
-    n, E = X.shape
-    D = Y.shape[1]
-    eye_e = torch.eye(E, dtype=X.dtype)
-    eye_n = torch.eye(n, dtype=X.dtype)
-
-    def k(a: int, x1: torch.Tensor, x2: torch.Tensor) -> torch.Tensor:
-        d = (x1 - x2) / ell[a]
-        return sf2[a] * torch.exp(-0.5 * (d * d).sum())
-
-    Kinv, beta = [], []
-    for a in range(D):
-        K = torch.stack([torch.stack([k(a, X[i], X[j]) for j in range(n)]) for i in range(n)])
-        Ki = torch.linalg.inv(K + sn2[a] * eye_n)
-        Kinv.append(Ki)
-        beta.append(Ki @ Y[:, a])
-    nu = X - m
-    mean = torch.zeros(D, dtype=X.dtype)
-    cross = torch.zeros(E, D, dtype=X.dtype)
-    for a in range(D):
-        lam = torch.diag(ell[a] ** 2)
-        inv_sl = torch.linalg.inv(S + lam)
-        det = torch.linalg.det(S @ torch.linalg.inv(lam) + eye_e)
-        acc = torch.zeros(E, dtype=X.dtype)
-        for i in range(n):
-            q = sf2[a] * det**-0.5 * torch.exp(-0.5 * nu[i] @ inv_sl @ nu[i])
-            mean[a] = mean[a] + beta[a][i] * q
-            acc = acc + beta[a][i] * q * nu[i]
-        cross[:, a] = S @ inv_sl @ acc
-    second = torch.zeros(D, D, dtype=X.dtype)
-    for a in range(D):
-        for b in range(D):
-            ia = torch.diag(ell[a] ** -2)
-            ib = torch.diag(ell[b] ** -2)
-            R = S @ (ia + ib) + eye_e
-            Rinv = torch.linalg.inv(R)
-            detR = torch.linalg.det(R)
-            Q = torch.zeros(n, n, dtype=X.dtype)
-            for i in range(n):
-                for j in range(n):
-                    z = ia @ nu[i] + ib @ nu[j]
-                    Q[i, j] = (
-                        k(a, X[i], m)
-                        * k(b, X[j], m)
-                        * detR**-0.5
-                        * torch.exp(0.5 * z @ Rinv @ S @ z)
-                    )
-            second[a, b] = beta[a] @ Q @ beta[b]
-            if a == b and latent:
-                second[a, b] = second[a, b] + sf2[a] - torch.trace(Kinv[a] @ Q)
-    cov = second - mean[:, None] * mean[None, :]
-    return mean, cov, cross
-
-
 @pytest.fixture
 def gp0_reference():
-    """Naive PILCO ``gp0``: ``gp0_reference(X, Y, ell, sf2, sn2, m, S, latent=True)``."""
-    return _gp0_reference
+    """Naive PILCO ``gp0`` (:func:`safe_pilco.moments.reference.gp0`)."""
+    from safe_pilco.moments.reference import gp0
+
+    return gp0
 
 
 @pytest.fixture(scope="session")
@@ -231,9 +163,9 @@ def obstacle_navigation_gp():
     import numpy as np
     import safe_pilco_envs  # noqa: F401
 
-    from safe_pilco.constraints import EllipsoidObstacle
-    from safe_pilco.features import StateFeatures
-    from safe_pilco.rollout import random_policy, rollout, training_pairs
+    from safe_pilco.experiment.rollout import random_policy, rollout, training_pairs
+    from safe_pilco.policy.features import StateFeatures
+    from safe_pilco.safety.constraints import EllipsoidObstacle
     from safe_pilco.transforms import StateNormalizer
 
     torch.set_num_threads(1)
@@ -247,3 +179,23 @@ def obstacle_navigation_gp():
     model.fit(restarts=1, maxiter=50, seed=0)
     yield env, model, EllipsoidObstacle.circle([2.0, 2.0], 0.8, [0, 1])
     env.close()
+
+
+@pytest.fixture(scope="module")
+def double_integrator_gp() -> MGPR:
+    """An exact GP fitted (one thread) to 120 seeded random transitions of a 2-D double
+    integrator: state ``(px, py, vx, vy)``, action ``(ax, ay)``, one decision ``0.2 s``. Used by
+    the safety-filter and step-model tests."""
+    import numpy as np
+
+    torch.set_num_threads(1)
+    dt, n = 0.2, 120
+    rng = np.random.default_rng(0)
+    x = rng.uniform(-3, 3, size=(n, 4))
+    u = rng.uniform(-1, 1, size=(n, 2))
+    dx = np.concatenate([dt * x[:, 2:] + 0.5 * dt**2 * u, dt * u], axis=1)
+    X = torch.as_tensor(np.concatenate([x, u], axis=1))
+    Y = torch.as_tensor(dx + 1e-4 * rng.standard_normal(dx.shape))
+    model = MGPR(X, Y)
+    model.fit(restarts=1, maxiter=60, seed=0)
+    return model

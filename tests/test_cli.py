@@ -75,7 +75,7 @@ def test_demo_loads_the_kernel_with_announcement_before_its_first_policy_search(
 
 
 def test_list_shows_every_builtin_experiment(capsys: pytest.CaptureFixture[str]) -> None:
-    from safe_pilco.experiments import list_experiments
+    from safe_pilco.experiment.config import list_experiments
 
     assert main(["list"]) == 0
     out = capsys.readouterr().out

@@ -1,6 +1,6 @@
 """Full experiment runs (``slow``: deselected by default; ``pytest -m slow`` runs them).
 
-The default suite runs a short version of the loop (tests/test_loop.py); these run the real
+The default suite runs a short version of the loop (tests/experiment/test_loop.py); these run the real
 configurations and check the published outcome.
 """
 
@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from safe_pilco.experiments import load_experiment
-from safe_pilco.loop import run_experiment
+from safe_pilco.experiment.config import load_experiment
+from safe_pilco.experiment.loop import run_experiment
 
 
 @pytest.mark.slow

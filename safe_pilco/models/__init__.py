@@ -1,6 +1,7 @@
-"""Dynamics models: Gaussian-process regression with exact moment matching."""
+"""Dynamics models: Gaussian-process regression with exact moment matching, and its one-step view."""
 
 from .mgpr import MGPR, FitResult
 from .sparse import SparseMGPR
+from .step_model import GPStepModel
 
-__all__ = ["MGPR", "FitResult", "SparseMGPR"]
+__all__ = ["MGPR", "FitResult", "GPStepModel", "SparseMGPR"]

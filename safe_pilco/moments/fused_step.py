@@ -3,7 +3,7 @@
 :func:`fused_rollout` computes what ``T`` calls of :func:`safe_pilco.pilco.propagate_step`
 compute for an RBF-network (SE-ARD) controller with ``sin``/``sat`` saturation or none and an
 SE-ARD GP dynamics model, reading the state itself or its features ``φ = [x, sin θ, cos θ]``
-(:class:`~safe_pilco.features.StateFeatures`) — per step the features' moments, controller moment
+(:class:`~safe_pilco.policy.features.StateFeatures`) — per step the features' moments, controller moment
 matching, squashing, the joint feature-action Gaussian, the GP moment matching and the state
 update — in one C++ forward pass (``_se_moments.cpp``: ``pilco_rollout_forward``) with a
 hand-derived backward pass through time (``pilco_rollout_backward``); :func:`fused_propagate_step`
@@ -30,7 +30,7 @@ from . import se as _se
 from .se import SETerms
 
 if TYPE_CHECKING:
-    from ..features import StateFeatures
+    from ..policy.features import StateFeatures
 
 #: Use the fused step and rollout where they apply (and :data:`safe_pilco.moments.se.USE_FUSED` is
 #: set); ``False`` forces the composed path.

@@ -22,8 +22,8 @@ import torch
 import safe_pilco.moments.fused_step as fused_step
 import safe_pilco.moments.se as se
 from safe_pilco import MGPR, PILCO, NumericalError, RBFController, SaturatingCost, propagate_step
-from safe_pilco.features import StateFeatures
 from safe_pilco.moments.se import SETerms, se_moment_match_factor
+from safe_pilco.policy.features import StateFeatures
 
 DT = torch.float64
 pytestmark = pytest.mark.usefixtures("single_thread")

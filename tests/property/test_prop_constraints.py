@@ -1,5 +1,6 @@
-"""Properties of safe_pilco.constraints: violation probabilities are probabilities, bounds are
-conservative, probabilities are monotone in the size of the unsafe set, bad input is named."""
+"""Properties of safe_pilco.safety.constraints and .probability: violation probabilities are
+probabilities, bounds are conservative, probabilities are monotone in the size of the unsafe set,
+bad input is named."""
 
 from __future__ import annotations
 
@@ -14,10 +15,8 @@ from _props import (
 from hypothesis import given
 from hypothesis import strategies as st
 
-from safe_pilco.constraints import (
-    BoxConstraint,
-    EllipsoidObstacle,
-    HalfspaceConstraint,
+from safe_pilco.safety.constraints import BoxConstraint, EllipsoidObstacle, HalfspaceConstraint
+from safe_pilco.safety.probability import (
     bivariate_normal_cdf,
     mvn_rectangle_probability,
     quadratic_form_cdf,

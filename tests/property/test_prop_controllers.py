@@ -1,4 +1,4 @@
-"""Properties of safe_pilco.controllers: actions respect the saturation, the moment-matched
+"""Properties of safe_pilco.policy.controllers: actions respect the saturation, the moment-matched
 joint distribution of state and action is a valid Gaussian, bad input is named."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from _props import DT, assert_finite, assert_named_error, assert_psd, gaussians
 from hypothesis import given
 from hypothesis import strategies as st
 
-from safe_pilco.controllers import LinearController, RBFController
+from safe_pilco.policy.controllers import LinearController, RBFController
 
 
 def _controller(kind: str, D: int, F: int, squash: str, seed: int, param_scale: float):

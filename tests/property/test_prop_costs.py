@@ -1,4 +1,4 @@
-"""Properties of safe_pilco.costs: expected saturating costs lie in [0, 1] with variance at most
+"""Properties of safe_pilco.policy.costs: expected saturating costs lie in [0, 1] with variance at most
 E(1 - E); quadratic costs are non-negative; bad input is named."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ from _props import DT, assert_finite, assert_named_error, gaussians
 from hypothesis import given
 from hypothesis import strategies as st
 
-from safe_pilco.costs import CostSum, QuadraticCost, SaturatingCost
+from safe_pilco.policy.costs import CostSum, QuadraticCost, SaturatingCost
 
 
 def _weights(rng: np.random.Generator, D: int, kind: str, scale: float) -> torch.Tensor:

@@ -1,4 +1,4 @@
-"""Properties of configuration loading (safe_pilco.experiments) and of the loop's set-up.
+"""Properties of configuration loading (safe_pilco.experiment.config) and of the loop's set-up.
 
 Any override of any key with any value either gives a configuration that the learning loop
 accepts, or a :class:`ConfigError` whose message starts with the key's name; a TOML file with a
@@ -15,7 +15,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from safe_pilco.experiments import (
+from safe_pilco.experiment.config import (
     BUILTIN,
     DEFAULTS,
     INT_BOUNDS,
@@ -28,7 +28,8 @@ from safe_pilco.experiments import (
     to_toml,
     validate,
 )
-from safe_pilco.loop import LearningLoop, read_run_config
+from safe_pilco.experiment.loop import LearningLoop
+from safe_pilco.experiment.run_directory import RunDirectory
 
 
 def _leaf_keys(table: dict, prefix: str = "") -> list[str]:
@@ -127,7 +128,7 @@ def test_any_value_of_any_key_is_accepted_or_named(base: str, key: str, value: o
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "config.toml"
         path.write_text(to_toml(config))
-        again = read_run_config(tmp)
+        again = RunDirectory(tmp).read_config()
         validate(again)
         assert again == config
     out = (Path("runs") / f"{config['name']}-seed{config['seed']}").resolve()

@@ -1,4 +1,4 @@
-"""Properties of safe_pilco.risk: aggregations are ordered (max <= independent <= union) and
+"""Properties of safe_pilco.safety.risk: aggregations are ordered (max <= independent <= union) and
 monotone in every per-step probability; trajectory risks are probabilities."""
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ from _props import DT, assert_named_error, assert_probability, gaussians
 from hypothesis import given
 from hypothesis import strategies as st
 
-from safe_pilco.constraints import BoxConstraint, EllipsoidObstacle, HalfspaceConstraint
-from safe_pilco.risk import RiskEstimator, aggregate
+from safe_pilco.safety.constraints import BoxConstraint, EllipsoidObstacle, HalfspaceConstraint
+from safe_pilco.safety.risk import RiskEstimator, aggregate
 
 probabilities = st.sampled_from([0.0, 1e-300, 1e-12, 1e-3, 0.3, 0.999999, 1.0])
 

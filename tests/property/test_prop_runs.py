@@ -1,4 +1,4 @@
-"""Properties of checkpoint loading (safe_pilco.runs) under random damage.
+"""Properties of checkpoint loading (safe_pilco.experiment.run_directory) under random damage.
 
 Random byte flips, truncations and garbage in any checkpoint file of either generation: the
 reader returns an intact generation (the newest undamaged one; a warning names the damaged file
@@ -18,7 +18,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from safe_pilco.runs import CheckpointWarning, RunDirectory
+from safe_pilco.experiment.run_directory import CheckpointWarning, RunDirectory
 
 FILES = ["state.json", "model.npz", "controller.npz"]
 

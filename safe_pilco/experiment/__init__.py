@@ -1,0 +1,1 @@
+"""Experiments: configuration, the learning loop, rollouts and run directories."""

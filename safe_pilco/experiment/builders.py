@@ -1,0 +1,227 @@
+"""Factories from an experiment configuration to the objects of the algorithm.
+
+Every object the learning loop uses is built here from the validated configuration
+(:mod:`safe_pilco.experiment.config`), so that the loop itself is only the composition:
+environment → data → dynamics model → PILCO problem (controller, cost, initial state) →
+Safe-PILCO rule. Configuration errors found while building (a size that does not fit the
+environment) raise :class:`~safe_pilco.experiment.config.ConfigError` naming the key.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..models import MGPR, SparseMGPR
+from ..pilco import PILCO
+from ..policy.controllers import Controller, LinearController, RBFController
+from ..policy.costs import Cost, FeatureCost, NormalizedCost, QuadraticCost, SaturatingCost
+from ..policy.features import StateFeatures, select
+from ..safety.constraints import BoxConstraint, Constraint, EllipsoidObstacle, HalfspaceConstraint
+from ..safety.risk import RiskEstimator
+from ..safety.safe_pilco import SafePILCO
+from ..transforms import StateNormalizer
+from .config import ConfigError
+from .rollout import Episode
+
+
+def make_env(config: dict[str, Any]) -> gym.Env:
+    """The configured gymnasium environment (the project's environments are registered first)."""
+    import safe_pilco_envs  # noqa: F401  (registers the SafePilco/ environments)
+
+    try:
+        return gym.make(config["env"], **config["env_kwargs"])
+    except gym.error.Error as exc:
+        raise ConfigError(f"env: cannot make {config['env']!r}: {exc}") from exc
+    except TypeError as exc:
+        raise ConfigError(f"env_kwargs: rejected by {config['env']!r}: {exc}") from exc
+
+
+def build_cost(config: dict[str, Any], features: StateFeatures) -> Cost:
+    """The configured cost on the raw state (possibly through the sin/cos features)."""
+    spec = config["cost"]
+    dim = features.feature_dim if spec["on"] == "features" else features.state_dim
+    target = torch.tensor(spec["target"], dtype=torch.float64)
+    weights = torch.tensor(spec["weights"], dtype=torch.float64)
+    if target.shape != (dim,):
+        raise ConfigError(
+            f"cost.target: expected {dim} numbers for cost.on = {spec['on']!r}, got {len(spec['target'])}"
+        )
+    if weights.shape not in ((dim,), (dim, dim)):
+        raise ConfigError(
+            f"cost.weights: expected {dim} numbers or a {dim}x{dim} matrix, got shape {tuple(weights.shape)}"
+        )
+    try:
+        base: Cost = (SaturatingCost if spec["type"] == "saturating" else QuadraticCost)(
+            target, weights
+        )
+    except ValueError as exc:
+        raise ConfigError(f"cost.weights: {exc}") from exc
+    return FeatureCost(base, features) if spec["on"] == "features" else base
+
+
+def build_constraints(config: dict[str, Any], state_dim: int) -> list[Constraint]:
+    """The configured constraints (raw state units), checked against the state dimension."""
+    out: list[Constraint] = []
+    for i, spec in enumerate(config["safety"]["constraints"]):
+        key = f"safety.constraints[{i}]"
+        try:
+            kind = spec["type"]
+            if kind == "box":
+                c: Constraint = BoxConstraint(
+                    spec["low"],
+                    spec["high"],
+                    spec["dims"],
+                    safe_inside=spec.get("safe_inside", True),
+                )
+                dims = list(spec["dims"])
+            elif kind == "halfspace":
+                c = HalfspaceConstraint(spec["a"], float(spec["b"]))
+                dims = list(range(len(spec["a"])))
+                if len(spec["a"]) != state_dim:
+                    raise ValueError(f"a: expected {state_dim} numbers, got {len(spec['a'])}")
+            else:
+                c = EllipsoidObstacle.circle(spec["center"], float(spec["radius"]), spec["dims"])
+                dims = list(spec["dims"])
+        except KeyError as exc:
+            raise ConfigError(f"{key}: missing key {exc}") from exc
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"{key}: {exc}") from exc
+        if any(not 0 <= d < state_dim for d in dims):
+            raise ConfigError(f"{key}.dims: expected indices in [0, {state_dim}), got {dims}")
+        out.append(c)
+    return out
+
+
+def build_normalizer(
+    config: dict[str, Any], episodes: Sequence[Episode], state_dim: int
+) -> StateNormalizer:
+    """The state normaliser: fitted to the episodes' states when ``normalize``, else identity."""
+    if not config["normalize"]:
+        return StateNormalizer.identity(state_dim)
+    states = np.concatenate([e.states for e in episodes])
+    return StateNormalizer.from_data(states, config["angle_dims"])
+
+
+def build_controller(
+    config: dict[str, Any],
+    features: StateFeatures,
+    normalizer: StateNormalizer,
+    initial_mean: Tensor,
+    initial_cov: Tensor,
+    max_action: Tensor,
+    seed: int,
+) -> Controller:
+    """The configured controller on the policy inputs; an RBF network's centres are drawn from
+    the normalised initial state distribution (``initial_mean: (D,)``, ``initial_cov: (D, D)``)."""
+    F, n_pol = max_action.shape[0], len(features.policy_dims)  # type: ignore[arg-type]
+    spec = config["controller"]
+    gen = torch.Generator().manual_seed(seed)
+    if spec["type"] == "linear":
+        return LinearController(n_pol, F, max_action, spec["squash"], generator=gen)
+    m_z, s_z = normalizer.normalize_gaussian(initial_mean, initial_cov)
+    m_phi, s_phi, _ = features.moments(m_z, s_z)
+    m_pol, s_pol = select(m_phi, s_phi, features.policy_dims)  # type: ignore[arg-type]
+    s_pol = 0.5 * (s_pol + s_pol.T) + 1e-9 * torch.eye(n_pol, dtype=torch.float64)
+    return RBFController(
+        n_pol,
+        F,
+        spec["num_basis"],
+        max_action,
+        spec["squash"],
+        initial_mean=m_pol,
+        initial_cov=s_pol,
+        generator=gen,
+    )
+
+
+def next_model(
+    config: dict[str, Any], X: Tensor, Y: Tensor, previous: MGPR | None, seed: int
+) -> MGPR:
+    """The dynamics GP for this iteration's data ``X: (n, E)``, ``Y: (n, D)``: the previous one
+    with the new data, or a new one.
+
+    ``model.type = "exact"`` keeps :class:`MGPR`; ``"sparse"`` uses :class:`SparseMGPR` with
+    ``M = min(model.inducing, n)`` inducing inputs; ``"auto"`` switches to the sparse GP once
+    ``n > model.sparse_above``. A new model starts from the previous one's (unconstrained)
+    hyperparameters exactly, and its inducing inputs, topped up with random data points (drawn
+    with ``seed``) when ``M`` grows.
+    """
+    spec = config["model"]
+    n = X.shape[0]
+    sparse = spec["type"] == "sparse" or (spec["type"] == "auto" and n > spec["sparse_above"])
+    wanted = min(spec["inducing"], n)
+    if previous is not None and isinstance(previous, SparseMGPR) == sparse:
+        if not sparse or previous.num_inducing >= wanted:
+            previous.set_data(X, Y)
+            return previous
+    floor = spec["noise_floor"]
+    if not sparse:
+        model = MGPR(X, Y, noise_floor=floor)
+    else:
+        gen = torch.Generator().manual_seed(seed)
+        inducing = X[torch.randperm(n, generator=gen)[:wanted]]
+        if isinstance(previous, SparseMGPR):
+            keep = previous.inducing.detach()
+            inducing = torch.cat([keep, inducing[: wanted - keep.shape[0]]])
+        model = SparseMGPR(X, Y, inducing=inducing, noise_floor=floor)
+    if previous is not None:
+        shared = {k: v for k, v in previous.parameter_state().items() if k != "_inducing"}
+        model.load_parameter_state(model.parameter_state() | shared)
+    return model
+
+
+def build_pilco(
+    config: dict[str, Any],
+    model: MGPR,
+    controller: Controller,
+    raw_cost: Cost,
+    normalizer: StateNormalizer,
+    initial_mean: Tensor,
+    initial_cov: Tensor,
+    features: StateFeatures,
+) -> PILCO:
+    """The PILCO problem in normalised units: the model, controller, the cost wrapped to read
+    normalised states, and the normalised initial state ``N(m0, S0)``."""
+    m_z, s_z = normalizer.normalize_gaussian(initial_mean, initial_cov)
+    return PILCO(
+        model,
+        controller,
+        NormalizedCost(raw_cost, normalizer),
+        config["horizon"],
+        m_z,
+        s_z,
+        features=features,
+    )
+
+
+def build_risk_estimator(
+    config: dict[str, Any], constraints: Sequence[Constraint], normalizer: StateNormalizer
+) -> RiskEstimator | None:
+    """The risk estimator of the constraints (``None`` without constraints)."""
+    if not constraints:
+        return None
+    return RiskEstimator(constraints, config["safety"]["aggregation"], normalizer=normalizer)
+
+
+def build_safe_pilco(
+    config: dict[str, Any], pilco: PILCO, estimator: RiskEstimator, penalty: float
+) -> SafePILCO:
+    """Safe-PILCO's accept/reject rule (table ``safety``) around ``pilco``, at penalty λ."""
+    safety = config["safety"]
+    return SafePILCO(
+        pilco,
+        estimator,
+        safety["threshold"],
+        penalty,
+        increase=safety["increase"],
+        decrease=safety["decrease"],
+        relax_below=safety["relax_below"],
+        max_attempts=safety["max_attempts"],
+        batched=config["policy"]["batched"],
+    )

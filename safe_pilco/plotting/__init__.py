@@ -1,0 +1,86 @@
+"""Paper figures from run directories (matplotlib, headless).
+
+Every figure function reads one or more run directories written by
+:mod:`safe_pilco.experiment.loop` and returns a :class:`FigureResult`: the matplotlib
+:class:`~matplotlib.figure.Figure` and the arrays it draws (for inspection and tests). Figures are
+built with matplotlib's object API (no ``pyplot``, no GUI backend, no global figure registry), so
+they work headless whatever ``MPLBACKEND`` is. :func:`save_figure` writes PNG and/or PDF files;
+:func:`make_figures` makes every figure a set of runs supports (this is what ``safe-pilco
+figures`` and ``paper_figs/make_all.py`` call).
+
+The figures (names as used by ``--only``; one module each in :mod:`safe_pilco.plotting.figures`,
+one script each in ``paper_figs/``):
+
+``learning_curves``
+    realised cost per episode, median and interquartile range over seeds, with the predicted
+    expected cost ± 2 × ``predicted_cost_std_bound`` (an *upper bound* on the std of the total:
+    Σ_t σ_t).
+``prediction``
+    long-term prediction of one learned episode: predicted state means ± 2σ against the realised
+    trajectory, per state dimension.
+``trajectories``
+    the x–y plane of a 2-D circle or box constraint (obstacles, crossing): learned and random
+    trajectories, the predicted 2σ ellipses of the planned trajectory, violations, start, goal.
+``safety_performance``
+    Safe-PILCO against plain PILCO over seeds: violations and return per episode, and the effect
+    of the threshold ε (when several ε were run) or the penalty λ per iteration.
+``calibration``
+    reliability diagram of the per-step predicted violation probabilities, per constraint.
+``rejections``
+    candidate risks against ε, rejected candidates and λ over the iterations.
+``model_check``
+    the final GP model's one-step predictions of held-out transitions (the last episode) with 2σ
+    error bars, against the realised increments.
+
+A figure whose inputs are missing raises :class:`~safe_pilco.errors.FigureDataError`, naming the
+missing file or key; partial runs (interrupted, or still running) are plotted with what exists.
+Nothing here writes to a run directory.
+
+The modules:
+
+=====================  ========================================================================
+:mod:`.runs`           reading run directories for figures (:class:`Run`), finding and grouping
+:mod:`.stats`          quantiles over seeds, Wilson intervals
+:mod:`.style`          the paper style, figure creation and saving, shared axes helpers
+:mod:`.labels`         names and units of the state coordinates of the known environments
+:mod:`.figures`        one module per figure
+:mod:`.registry`       :data:`FIGURES` and :func:`make_figures` (``safe-pilco figures``)
+=====================  ========================================================================
+"""
+
+from __future__ import annotations
+
+from ..errors import FigureDataError
+from .figures.calibration import risk_calibration
+from .figures.learning_curves import learning_curves
+from .figures.model_check import model_check
+from .figures.prediction import long_term_prediction
+from .figures.rejections import rejections
+from .figures.safety_performance import safety_performance
+from .figures.trajectories import trajectories
+from .registry import FIGURES, MakeReport, make_figures
+from .runs import Run, RunLike, find_runs, group_runs
+from .stats import wilson_interval
+from .style import PALETTE, FigureResult, save_figure
+
+__all__ = [
+    "FIGURES",
+    "PALETTE",
+    "FigureDataError",
+    "FigureResult",
+    "MakeReport",
+    "Run",
+    "RunLike",
+    "find_runs",
+    "group_runs",
+    "learning_curves",
+    "long_term_prediction",
+    "make_figures",
+    "model_check",
+    "rejections",
+    "risk_calibration",
+    "safety_performance",
+    "save_figure",
+    "trajectories",
+    "wilson_interval",
+]

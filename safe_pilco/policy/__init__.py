@@ -1,0 +1,1 @@
+"""Policies and what they are judged by: controllers, costs and state features."""

@@ -1,0 +1,351 @@
+"""Policies: linear and RBF-network controllers with optional sine saturation.
+
+Each controller maps a state ``x: (..., D)`` to the applied action ``u: (..., F)``
+(``__call__``) and propagates a Gaussian state ``N(mean, cov)`` to the moments of the action
+(``moment_match``): ``mean_u (..., F)``, ``cov_u (..., F, F)`` and ``cross_cov = Cov[x, u]
+(..., D, F)``. Inside the propagation the cross-covariance travels as a factor ``C`` with
+``Cov[x, u] = cov @ C`` (:meth:`Controller.moment_matcher`), which lets PILCO chain it through
+state features without inverting any covariance. With ``max_action`` set the pre-squash action ``ũ`` is squashed by
+``e sin(ũ)`` (``squash="sin"``, PILCO's gSin) or ``e (9 sin ũ + sin 3ũ) / 8`` (``"sat"``):
+the pre-squash action is first matched to a Gaussian (exact for the linear controller, moment
+matching for the RBF network) and the squashed moments are then exact for that Gaussian.
+"""
+
+from __future__ import annotations
+
+import abc
+import copy
+from collections.abc import Callable, Sequence
+
+import torch
+from torch import Tensor, nn
+
+from .._validation import as_tensor, check_finite, check_gaussian, check_last_dims, check_positive
+from ..linalg import jittered_cholesky
+from ..moments.se import SETerms, se_ard_kernel, se_moment_match_factor
+from ..moments.squash import SquashName, squash, squash_moments
+
+MomentFn = Callable[[Tensor, Tensor], tuple[Tensor, Tensor, Tensor]]
+
+#: Noise variance of PILCO's deterministic-GP (RBF) policy: regularises ``(K + σ² I)⁻¹``.
+RBF_NOISE_VARIANCE = 1e-4
+
+
+class Controller(nn.Module, abc.ABC):
+    """Base class: a pre-squash map ``ũ(x)`` plus optional saturation to ``|u| <= max_action``."""
+
+    def __init__(
+        self,
+        state_dim: int,
+        action_dim: int,
+        max_action: float | Tensor | None = None,
+        squash: SquashName = "sin",
+    ) -> None:
+        super().__init__()
+        if state_dim < 1 or action_dim < 1:
+            raise ValueError(f"state_dim, action_dim: expected >= 1, got {state_dim}, {action_dim}")
+        if squash not in ("sin", "sat"):
+            raise ValueError(f"squash: expected 'sin' or 'sat', got {squash!r}")
+        self.state_dim = int(state_dim)
+        self.action_dim = int(action_dim)
+        self.squash_kind: SquashName = squash
+        if max_action is None:
+            self.register_buffer("max_action", None)
+        else:
+            e = as_tensor(max_action, "max_action")
+            if e.dim() == 0:
+                e = e.expand(action_dim).clone()
+            if e.shape != (action_dim,):
+                raise ValueError(
+                    f"max_action: expected a scalar or shape ({action_dim},), got {tuple(e.shape)}"
+                )
+            check_positive(e, "max_action")
+            self.register_buffer("max_action", e.to(torch.float64))
+
+    #: ``R`` for a batch of ``R`` controllers (independent restarts, see :meth:`batched`), else
+    #: ``None``. A batched controller's parameters carry a leading ``(R,)`` dimension and its
+    #: inputs a leading ``R`` dimension: ``x: (R, ..., D)``.
+    batch_size: int | None = None
+
+    def batched(self, restarts: int, generator: torch.Generator | None = None) -> Controller:
+        """A batch of ``restarts`` independent copies: the first with this controller's
+        parameters, the others drawn by :meth:`randomize` (in order, from ``generator``)."""
+        if self.batch_size is not None:
+            raise ValueError("batched: the controller is already a batch")
+        if int(restarts) != restarts or restarts < 1:
+            raise ValueError(f"restarts: expected an integer >= 1, got {restarts}")
+        draws = [self.state_dict()]
+        scratch = copy.deepcopy(self)
+        for _ in range(1, restarts):
+            scratch.randomize(generator)
+            draws.append(copy.deepcopy(scratch.state_dict()))
+        out = copy.deepcopy(self)
+        names = {name for name, _ in self.named_parameters()}
+        for name in names:
+            stacked = torch.stack([d[name].detach() for d in draws])
+            setattr(out, name, nn.Parameter(stacked))
+        out.batch_size = int(restarts)
+        return out
+
+    def select(self, index: int) -> dict[str, Tensor]:
+        """The state dict of restart ``index`` of a batched controller (unbatched shapes)."""
+        if self.batch_size is None:
+            raise ValueError("select: the controller is not a batch (see batched())")
+        names = {name for name, _ in self.named_parameters()}
+        return {
+            k: (v[index] if k in names else v).detach().clone()
+            for k, v in self.state_dict().items()
+        }
+
+    def subset(self, indices: Sequence[int]) -> Controller:
+        """A batch of the restarts ``indices`` of a batched controller (copies of their
+        parameters, in that order)."""
+        if self.batch_size is None:
+            raise ValueError("subset: the controller is not a batch (see batched())")
+        rows = [int(i) for i in indices]
+        if not rows or any(not 0 <= i < self.batch_size for i in rows):
+            raise ValueError(
+                f"indices: expected a non-empty list of restarts in [0, {self.batch_size}), "
+                f"got {rows}"
+            )
+        out = copy.deepcopy(self)
+        for name, param in self.named_parameters():
+            setattr(out, name, nn.Parameter(param.detach()[rows].clone(), param.requires_grad))
+        out.batch_size = len(rows)
+        return out
+
+    def _aligned(self, param: Tensor, x: Tensor, core_dims: int) -> Tensor:
+        """``param`` viewed to broadcast against ``x: (R, ..., core)``: ``(R, 1, ..., *param[1:])``.
+
+        ``core_dims`` is the number of trailing (non-batch) dimensions of ``x``.
+        """
+        if self.batch_size is None:
+            return param
+        extra = x.dim() - core_dims - 1
+        if extra < 0 or x.shape[0] not in (1, self.batch_size):
+            raise ValueError(
+                f"x: a batch of {self.batch_size} controllers expects inputs (R = "
+                f"{self.batch_size}, ..., {self.state_dim}), got {tuple(x.shape)}"
+            )
+        return param.reshape(param.shape[0], *([1] * extra), *param.shape[1:])
+
+    @abc.abstractmethod
+    def pre_squash(self, x: Tensor) -> Tensor:
+        """Unsaturated action ``ũ(x): (..., F)`` for ``x: (..., D)`` (unchecked)."""
+
+    @abc.abstractmethod
+    def _pre_squash_moments(self) -> MomentFn:
+        """A function ``(mean, cov) -> (mean_ũ, cov_ũ, C)`` with ``Cov[x, ũ] = cov @ C``,
+        parameters prepared once."""
+
+    @abc.abstractmethod
+    def randomize(self, generator: torch.Generator | None = None) -> None:
+        """Draw new parameters as for a fresh restart."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        """Applied action ``u: (..., F)`` for states ``x: (..., D)``."""
+        x = as_tensor(x, "x", dtype=self._dtype())
+        check_last_dims(x, "x", (self.state_dim,), f"(..., {self.state_dim})")
+        check_finite(x, "x")
+        u = self.pre_squash(x)
+        if self.max_action is None:
+            return u
+        return squash(u, self.max_action.to(u), self.squash_kind)
+
+    def moment_matcher(self) -> MomentFn:
+        """Unchecked ``(mean, cov) -> (mean_u (..., F), cov_u (..., F, F), C (..., D, F))`` with
+        ``Cov[x, u] = cov @ C``, for repeated use in a propagation.
+
+        Parameter-only work (e.g. the RBF network's Cholesky factor) is done once, here.
+        """
+        pre = self._pre_squash_moments()
+        if self.max_action is None:
+            return pre
+        kind = self.squash_kind
+
+        def matched(mean: Tensor, cov: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+            m_u, s_u, factor = pre(mean, cov)
+            m_g, s_g, dgain = squash_moments(m_u, s_u, self.max_action.to(m_u), kind)
+            return m_g, s_g, factor * dgain[..., None, :]
+
+        spec = getattr(pre, "se_step_spec", None)
+        if spec is not None:  # an SE-ARD network: the fused PILCO step can take it
+            matched.se_step_spec = lambda mean: (spec(mean)[0], self.max_action.to(mean), kind)  # type: ignore[attr-defined]
+        return matched
+
+    def moment_match(self, mean: Tensor, cov: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Moments of the applied action for ``x ~ N(mean, cov)``.
+
+        Args:
+            mean: ``(..., D)``; cov: ``(..., D, D)`` positive semi-definite.
+
+        Returns:
+            mean_u ``(..., F)``, cov_u ``(..., F, F)``, cross_cov ``Cov[x, u]: (..., D, F)``.
+        """
+        mean = as_tensor(mean, "mean", dtype=self._dtype())
+        cov = as_tensor(cov, "cov", dtype=self._dtype())
+        check_gaussian(mean, cov, self.state_dim, "mean", "cov")
+        mean, cov = torch.broadcast_tensors(mean[..., None], cov)
+        mean_u, cov_u, factor = self.moment_matcher()(mean[..., 0], cov)
+        return mean_u, cov_u, torch.matmul(cov, factor)
+
+    def _dtype(self) -> torch.dtype:
+        return next(self.parameters()).dtype
+
+
+class LinearController(Controller):
+    """``ũ = W x + b`` with ``W: (F, D)``, ``b: (F,)``; exact Gaussian moments before squashing."""
+
+    def __init__(
+        self,
+        state_dim: int,
+        action_dim: int,
+        max_action: float | Tensor | None = None,
+        squash: SquashName = "sin",
+        *,
+        dtype: torch.dtype = torch.float64,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        super().__init__(state_dim, action_dim, max_action, squash)
+        self.weight = nn.Parameter(torch.zeros(action_dim, state_dim, dtype=dtype))
+        self.bias = nn.Parameter(torch.zeros(action_dim, dtype=dtype))
+        self.randomize(generator)
+
+    def randomize(self, generator: torch.Generator | None = None) -> None:
+        with torch.no_grad():
+            self.weight.copy_(
+                0.1 * torch.randn(self.weight.shape, generator=generator, dtype=self.weight.dtype)
+            )
+            self.bias.zero_()
+
+    def pre_squash(self, x: Tensor) -> Tensor:
+        W = self._aligned(self.weight, x, 1)
+        return (W @ x[..., None]).squeeze(-1) + self._aligned(self.bias, x, 1)
+
+    def _pre_squash_moments(self) -> MomentFn:
+        def linear(mean: Tensor, cov: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+            W, b = self._aligned(self.weight, mean, 1), self._aligned(self.bias, mean, 1)
+            W_t = W.transpose(-1, -2)
+            return (
+                (W @ mean[..., None]).squeeze(-1) + b,
+                W @ cov @ W_t,
+                W_t.expand(*mean.shape[:-1], *W_t.shape[-2:]),
+            )
+
+        return linear
+
+
+class RBFController(Controller):
+    """PILCO's RBF network: the posterior mean of a deterministic GP with pseudo-data.
+
+    ``ũ_f(x) = Σ_i β_fi exp(-½ (x - c_i)ᵀ Λ_f⁻¹ (x - c_i))`` with centres ``c: (N, D)``,
+    pseudo-targets ``y: (N, F)``, lengthscales ``ℓ: (F, D)`` and
+    ``β_f = (K_f + σ² I)⁻¹ y_f`` (unit signal variance, ``σ² =`` :data:`RBF_NOISE_VARIANCE`).
+    As in PILCO, the centres are drawn from the initial state distribution ``N(initial_mean,
+    initial_cov)`` and the targets as ``0.1 · N(0, 1)``; lengthscales start at 1. The Gaussian
+    moments of ``ũ`` are those of a GP mean (:func:`~safe_pilco.moments.se.se_moment_match`
+    without the latent-variance term).
+    """
+
+    def __init__(
+        self,
+        state_dim: int,
+        action_dim: int,
+        num_basis: int,
+        max_action: float | Tensor | None = None,
+        squash: SquashName = "sin",
+        *,
+        initial_mean: Tensor | None = None,
+        initial_cov: Tensor | None = None,
+        dtype: torch.dtype = torch.float64,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        super().__init__(state_dim, action_dim, max_action, squash)
+        if num_basis < 1:
+            raise ValueError(f"num_basis: expected >= 1, got {num_basis}")
+        self.num_basis = int(num_basis)
+        mean = torch.zeros(state_dim, dtype=dtype) if initial_mean is None else initial_mean
+        cov = torch.eye(state_dim, dtype=dtype) if initial_cov is None else initial_cov
+        mean = as_tensor(mean, "initial_mean", dtype=dtype)
+        cov = as_tensor(cov, "initial_cov", dtype=dtype)
+        check_gaussian(mean, cov, state_dim, "initial_mean", "initial_cov")
+        if mean.dim() != 1:
+            raise ValueError(
+                f"initial_mean: expected shape ({state_dim},), got {tuple(mean.shape)}"
+            )
+        self.register_buffer("initial_mean", mean.clone())
+        self.register_buffer("initial_cov", cov.clone())
+        self.centres = nn.Parameter(torch.zeros(num_basis, state_dim, dtype=dtype))
+        self.targets = nn.Parameter(torch.zeros(num_basis, action_dim, dtype=dtype))
+        self.log_lengthscales = nn.Parameter(torch.zeros(action_dim, state_dim, dtype=dtype))
+        self.randomize(generator)
+
+    def randomize(self, generator: torch.Generator | None = None) -> None:
+        with torch.no_grad():
+            eigval, eigvec = torch.linalg.eigh(self.initial_cov)
+            root = eigvec * eigval.clamp_min(0.0).sqrt()
+            # draws on the CPU (the generator's device), then moved to the parameters' device
+            z = torch.randn(self.centres.shape, generator=generator, dtype=self.centres.dtype)
+            self.centres.copy_(self.initial_mean + z.to(root) @ root.T)
+            self.targets.copy_(
+                0.1 * torch.randn(self.targets.shape, generator=generator, dtype=self.targets.dtype)
+            )
+            self.log_lengthscales.zero_()
+
+    def _terms(self) -> SETerms:
+        """The network as a GP mean; with a batch, every tensor has a leading ``(R,)``."""
+        inv_ell = self.log_lengthscales.neg().exp()  # ([R,] F, D)
+        log_sf2 = torch.zeros_like(inv_ell[..., 0])
+        K = se_ard_kernel(self.centres, self.centres, inv_ell, log_sf2)
+        eye = torch.eye(self.num_basis, dtype=K.dtype, device=K.device)
+        chol, _ = jittered_cholesky(
+            K + RBF_NOISE_VARIANCE * eye, name="RBF controller kernel matrix"
+        )
+        beta = torch.cholesky_solve(self.targets.transpose(-1, -2)[..., None], chol).squeeze(-1)
+        return SETerms(
+            inputs=self.centres,
+            inv_lengthscales=inv_ell,
+            log_signal_variance=log_sf2,
+            beta=beta,
+            inv_k=None,
+        )
+
+    def _terms_for(self, terms: SETerms, x: Tensor) -> SETerms:
+        """``terms`` with the batch dimension aligned to ``x: (R, ..., D)`` (unbatched: as is)."""
+        if self.batch_size is None:
+            return terms
+        return SETerms(
+            inputs=self._aligned(terms.inputs, x, 1),
+            inv_lengthscales=self._aligned(terms.inv_lengthscales, x, 1),
+            log_signal_variance=self._aligned(terms.log_signal_variance, x, 1),
+            beta=self._aligned(terms.beta, x, 1),
+            inv_k=None,
+        )
+
+    def pre_squash(self, x: Tensor) -> Tensor:
+        terms = self._terms_for(self._terms(), x)
+        k = se_ard_kernel(
+            x[..., None, :], terms.inputs, terms.inv_lengthscales, terms.log_signal_variance
+        )
+        return (k[..., 0, :] * terms.beta).sum(-1)
+
+    def _pre_squash_moments(self) -> MomentFn:
+        terms = self._terms()
+        aligned: dict[int, SETerms] = {}  # by the number of batch dims of the input
+
+        def rbf(mean: Tensor, cov: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+            key = mean.dim()
+            if key not in aligned:
+                aligned[key] = self._terms_for(terms, mean)
+            return se_moment_match_factor(mean, cov, aligned[key])
+
+        def step_spec(mean: Tensor) -> tuple[SETerms, Tensor | None, str | None]:
+            key = mean.dim()
+            if key not in aligned:
+                aligned[key] = self._terms_for(terms, mean)
+            return aligned[key], None, None
+
+        #: What :func:`~safe_pilco.moments.fused_step.fused_propagate_step` needs: the network as
+        #: a GP mean aligned to the input batch, the saturation amplitude and kind.
+        rbf.se_step_spec = step_spec  # type: ignore[attr-defined]
+        return rbf

@@ -1,0 +1,61 @@
+r"""Safety: state constraints, their violation risk, Safe-PILCO, and run-time safety layers.
+
+A constraint is ``g(x) <= 0`` on the safe side (:mod:`~safe_pilco.safety.constraints`, where the
+convention is stated); every probability in this package is a probability of violation.
+
+Modules, from the numerics up:
+
+* :mod:`~safe_pilco.safety.probability` -- Gaussian probabilities (bivariate normal CDF, boxes,
+  quadratic forms): pure, differentiable functions.
+* :mod:`~safe_pilco.safety.constraints` -- :class:`HalfspaceConstraint`, :class:`BoxConstraint`,
+  :class:`EllipsoidObstacle` and their violation probabilities under a Gaussian state.
+* :mod:`~safe_pilco.safety.risk` -- :class:`RiskEstimator`: the risk of a predicted trajectory.
+* :mod:`~safe_pilco.safety.safe_pilco` -- :class:`SafePILCO`: penalised policy search that rejects
+  policies whose predicted risk is too high.
+* :mod:`~safe_pilco.safety.calibration` -- predicted risks against trajectories sampled from the
+  model.
+* :mod:`~safe_pilco.safety.halfspaces` -- constraints as half-spaces near a point, and
+  :mod:`~safe_pilco.safety.qp` -- the QP solved in place by OSQP: the pieces of the two run-time
+  layers,
+* :mod:`~safe_pilco.safety.filter` -- :class:`SafetyFilter`: the smallest change of an action
+  that keeps the GP's prediction safe, and
+* :mod:`~safe_pilco.safety.mpc` -- :class:`GPMPC`: chance-constrained model-predictive control.
+"""
+
+from .calibration import CalibrationResult, sample_trajectories, violation_calibration
+from .constraints import BoxConstraint, Constraint, EllipsoidObstacle, HalfspaceConstraint
+from .filter import STATUSES, FilteredPolicy, FilterResult, SafetyFilter, filter_from_config
+from .halfspaces import linearize_constraint, num_halfspaces
+from .mpc import GPMPC, MPCResult, mpc_from_config
+from .probability import bivariate_normal_cdf, mvn_rectangle_probability, quadratic_form_cdf
+from .risk import Aggregation, RiskEstimator, TrajectoryRisk, aggregate
+from .safe_pilco import SafeDecision, SafePILCO
+
+__all__ = [
+    "GPMPC",
+    "STATUSES",
+    "Aggregation",
+    "BoxConstraint",
+    "CalibrationResult",
+    "Constraint",
+    "EllipsoidObstacle",
+    "FilterResult",
+    "FilteredPolicy",
+    "HalfspaceConstraint",
+    "MPCResult",
+    "RiskEstimator",
+    "SafeDecision",
+    "SafePILCO",
+    "SafetyFilter",
+    "TrajectoryRisk",
+    "aggregate",
+    "bivariate_normal_cdf",
+    "filter_from_config",
+    "linearize_constraint",
+    "mpc_from_config",
+    "mvn_rectangle_probability",
+    "num_halfspaces",
+    "quadratic_form_cdf",
+    "sample_trajectories",
+    "violation_calibration",
+]

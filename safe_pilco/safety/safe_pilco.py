@@ -1,0 +1,237 @@
+"""Safe-PILCO (Polymenakos, Abate & Roberts 2019): penalised and rejecting policy search.
+
+The objective is ``J_λ = Σ_t E[c(x_t)] + λ · risk`` with ``λ > 0`` (a larger ``λ`` is always more
+conservative), where ``risk`` is the :class:`~safe_pilco.safety.risk.RiskEstimator`'s aggregated
+violation probability of the same propagated trajectory. After each optimisation the candidate's
+predicted risk is compared with the threshold ``ε``:
+
+* ``risk < ε``: accepted; if moreover ``risk < relax_below · ε`` (``¼`` by default) the penalty is
+  relaxed, ``λ ← decrease · λ`` (0.75), for the next call;
+* otherwise rejected: ``λ ← increase · λ`` (1.5) and the policy is re-optimised on the *same*
+  model, up to ``max_attempts`` times.
+
+When no candidate is accepted, the last accepted parameters (then ``backup``, if given) are tried
+in turn: the first whose predicted risk *under the current model* is below ``ε`` is put back in
+the controller. If neither qualifies, the controller gets back the parameters it had before the
+call and the decision is not executable. **A rejected candidate is never left in the
+controller**: a caller that rolls out ``pilco.controller`` only when
+:attr:`SafeDecision.executable` is true never executes a policy judged unsafe.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from ..errors import NumericalError
+from ..pilco import PILCO
+from .risk import RiskEstimator
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class SafeDecision:
+    """The outcome of one :meth:`SafePILCO.optimize_policy` call.
+
+    Attributes:
+        accepted: a candidate met ``risk < ε``.
+        executable: the controller now holds a policy that may be run (the accepted candidate, an
+            earlier accepted one, or the backup); ``False`` means: run nothing.
+        source: ``"accepted"``, ``"previous"`` (last accepted policy kept), ``"backup"`` or
+            ``"none"``.
+        risk: predicted risk of the policy now in the controller (``nan`` if none).
+        per_constraint_risk: the same, per constraint.
+        expected_cost: its predicted expected cost.
+        penalty: ``λ`` used in the last attempt; ``next_penalty``: ``λ`` for the next call.
+        attempts: optimisations run; ``candidate_risks``: predicted risk of each candidate.
+
+    Example:
+        >>> d = SafeDecision(True, True, "accepted", 0.01, [0.01], 3.2, 1.0, 0.75, 1, [0.01])
+        >>> d.executable, d.to_dict()["next_penalty"]
+        (True, 0.75)
+    """
+
+    accepted: bool
+    executable: bool
+    source: str
+    risk: float
+    per_constraint_risk: list[float]
+    expected_cost: float
+    penalty: float
+    next_penalty: float
+    attempts: int
+    candidate_risks: list[float] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+class SafePILCO:
+    """Wraps a :class:`~safe_pilco.pilco.PILCO` with a risk estimator and the accept/reject rule.
+
+    Args:
+        pilco: the PILCO instance (model, controller, cost, horizon, initial state).
+        risk_estimator: turns the predicted states into violation probabilities.
+        threshold: ``ε ∈ (0, 1)``, the largest acceptable predicted risk.
+        penalty: initial ``λ > 0``.
+        increase, decrease: factors applied to ``λ`` after a rejection (``> 1``) and after an
+            acceptance with risk below ``relax_below · ε`` (``(0, 1]``).
+        max_attempts: optimisations per call before giving up.
+        backup: parameters (a ``state_dict``) of a controller that may be run when no candidate
+            has ever been accepted.
+        batched: optimise the restarts of the first attempt as one batch
+            (``PILCO.optimize_policy(batched=True)``).
+
+    Example:
+        >>> from safe_pilco import MGPR, PILCO, LinearController, SaturatingCost
+        >>> from safe_pilco.safety import HalfspaceConstraint, RiskEstimator, SafePILCO
+        >>> gen = torch.Generator().manual_seed(0)
+        >>> xu = 2 * torch.rand(30, 2, generator=gen, dtype=torch.float64) - 1  # [x, u]
+        >>> model = MGPR(xu, 0.5 * xu[:, 1:])  # a GP of x' - x = 0.5 u (hyperparameters unfitted)
+        >>> pilco = PILCO(
+        ...     model,
+        ...     LinearController(1, 1, max_action=1.0, generator=gen),
+        ...     SaturatingCost(torch.tensor([0.5], dtype=torch.float64), torch.tensor([1.0], dtype=torch.float64)),
+        ...     4,  # horizon T
+        ...     torch.zeros(1, dtype=torch.float64),
+        ...     0.01 * torch.eye(1, dtype=torch.float64),
+        ... )
+        >>> safe = SafePILCO(pilco, RiskEstimator([HalfspaceConstraint([1.0], 3.0)]), threshold=0.05)
+        >>> decision = safe.optimize_policy(maxiter=5, seed=0)  # x <= 3 is easy to keep
+        >>> decision.accepted, decision.source, decision.risk < 0.05
+        (True, 'accepted', True)
+    """
+
+    def __init__(
+        self,
+        pilco: PILCO,
+        risk_estimator: RiskEstimator,
+        threshold: float,
+        penalty: float = 1.0,
+        *,
+        increase: float = 1.5,
+        decrease: float = 0.75,
+        relax_below: float = 0.25,
+        max_attempts: int = 5,
+        backup: dict[str, Tensor] | None = None,
+        batched: bool = False,
+    ) -> None:
+        self.batched = bool(batched)
+        if not (0.0 < threshold < 1.0):
+            raise ValueError(f"threshold: expected 0 < ε < 1, got {threshold}")
+        if not (penalty > 0.0 and math.isfinite(penalty)):
+            raise ValueError(f"penalty: expected a finite λ > 0, got {penalty}")
+        if not increase > 1.0:
+            raise ValueError(f"increase: expected > 1, got {increase}")
+        if not (0.0 < decrease <= 1.0):
+            raise ValueError(f"decrease: expected 0 < decrease <= 1, got {decrease}")
+        if not (0.0 < relax_below <= 1.0):
+            raise ValueError(f"relax_below: expected 0 < relax_below <= 1, got {relax_below}")
+        if max_attempts < 1:
+            raise ValueError(f"max_attempts: expected >= 1, got {max_attempts}")
+        self.pilco, self.risk_estimator = pilco, risk_estimator
+        self.threshold, self.penalty = float(threshold), float(penalty)
+        self.increase, self.decrease, self.relax_below = increase, decrease, relax_below
+        self.max_attempts = int(max_attempts)
+        self.backup = None if backup is None else copy.deepcopy(backup)
+        self.last_accepted: dict[str, Tensor] | None = None
+
+    def objective(self, penalty: float | None = None, *, reduce: bool = True) -> Tensor:
+        """``J + λ · risk`` from one propagation, averaged over the initial distributions
+        (``reduce=False``: one value per initial distribution, and per restart of a batched
+        controller). ``penalty``: ``λ`` (default: the current :attr:`penalty`)."""
+        lam = self.penalty if penalty is None else penalty
+        means, covs = self.pilco.propagate()
+        risk = self.risk_estimator.trajectory_risk(means, covs).penalty
+        value = self.pilco.trajectory_cost(means, covs) + lam * risk
+        return value.mean() if reduce else value
+
+    def evaluate(self) -> tuple[float, list[float], float]:
+        """Predicted ``(risk, per-constraint risk, expected cost)`` of the current controller."""
+        with torch.no_grad():
+            means, covs = self.pilco.propagate()
+            risk = self.risk_estimator.trajectory_risk(means, covs)
+            cost = self.pilco.trajectory_cost(means, covs)
+        total = float(risk.total.max())  # the worst initial distribution decides
+        per_k = risk.per_constraint.reshape(-1, risk.per_constraint.shape[-1]).amax(0).tolist()
+        return total, per_k, float(cost.mean())
+
+    def optimize_policy(
+        self, maxiter: int = 50, restarts: int = 1, *, seed: int | None = None
+    ) -> SafeDecision:
+        """Optimise, check the predicted risk, accept or re-optimise with a larger ``λ``."""
+        controller = self.pilco.controller
+        before = copy.deepcopy(controller.state_dict())
+        candidate_risks: list[float] = []
+        lam = self.penalty
+        for attempt in range(1, self.max_attempts + 1):
+            try:
+                self.pilco.optimize_policy(
+                    maxiter,
+                    restarts if attempt == 1 else 1,
+                    seed=None if seed is None else seed + attempt,
+                    objective=lambda lam=lam: self.objective(lam, reduce=False),
+                    batched=self.batched,
+                )
+                risk, per_k, cost = self.evaluate()
+            except NumericalError as exc:
+                logger.warning("Safe-PILCO attempt %d failed: %s", attempt, exc)
+                risk, per_k, cost = math.nan, [], math.nan
+            candidate_risks.append(risk)
+            if math.isfinite(risk) and risk < self.threshold:
+                self.last_accepted = copy.deepcopy(controller.state_dict())
+                self.penalty = (
+                    lam * self.decrease if risk < self.relax_below * self.threshold else lam
+                )
+                decision = SafeDecision(
+                    True,
+                    True,
+                    "accepted",
+                    risk,
+                    per_k,
+                    cost,
+                    lam,
+                    self.penalty,
+                    attempt,
+                    candidate_risks,
+                )
+                logger.info("Safe-PILCO accepted: %s", decision)
+                return decision
+            lam *= self.increase
+        self.penalty = lam
+        source, risk, per_k, cost = "none", math.nan, [], math.nan
+        for name, params in (("previous", self.last_accepted), ("backup", self.backup)):
+            if params is None:
+                continue
+            controller.load_state_dict(params)
+            try:
+                risk, per_k, cost = self.evaluate()
+            except NumericalError:
+                risk, per_k, cost = math.nan, [], math.nan
+            if math.isfinite(risk) and risk < self.threshold:
+                source = name
+                break
+        if source == "none":
+            controller.load_state_dict(before)
+            risk, per_k, cost = math.nan, [], math.nan
+        decision = SafeDecision(
+            False,
+            source != "none",
+            source,
+            risk,
+            per_k,
+            cost,
+            lam / self.increase,
+            lam,
+            self.max_attempts,
+            candidate_risks,
+        )
+        logger.info("Safe-PILCO rejected every candidate: %s", decision)
+        return decision

@@ -1,0 +1,217 @@
+"""Safe-PILCO: the λ schedule, acceptance and rejection, and that a rejected policy never runs."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import gymnasium as gym
+import pytest
+import torch
+
+from safe_pilco import MGPR, PILCO, LinearController, SaturatingCost
+from safe_pilco.safety.constraints import HalfspaceConstraint
+from safe_pilco.safety.risk import RiskEstimator
+from safe_pilco.safety.safe_pilco import SafePILCO
+
+DT = torch.float64
+
+
+def small_pilco(seed: int = 0) -> PILCO:
+    """A GP of x' = x + 0.5 u on [-2, 2] x [-1, 1], a saturated linear controller, T = 4."""
+    gen = torch.Generator().manual_seed(seed)
+    x = 4 * torch.rand(60, 1, generator=gen, dtype=DT) - 2
+    u = 2 * torch.rand(60, 1, generator=gen, dtype=DT) - 1
+    model = MGPR(
+        torch.cat([x, u], -1), 0.5 * u + 0.01 * torch.randn(60, 1, generator=gen, dtype=DT)
+    )
+    model.fit(restarts=1, maxiter=50, seed=seed)
+    controller = LinearController(1, 1, max_action=1.0, generator=gen)
+    cost = SaturatingCost(torch.tensor([1.5], dtype=DT), torch.tensor([2.0], dtype=DT))
+    return PILCO(
+        model, controller, cost, 4, torch.zeros(1, dtype=DT), 0.01 * torch.eye(1, dtype=DT)
+    )
+
+
+class Scripted:
+    """Replaces optimisation and evaluation by scripted risks (tests the rule only): the i-th
+    evaluation returns ``risks[i]``; each optimisation writes its call number into the bias."""
+
+    def __init__(self, safe: SafePILCO, risks: list[float]) -> None:
+        self.risks = list(risks)
+        self.calls = 0
+        self.evaluations = 0
+        safe.pilco.optimize_policy = self.optimize  # type: ignore[method-assign]
+        safe.evaluate = self.evaluate  # type: ignore[method-assign]
+        self.safe = safe
+
+    def optimize(self, *args, **kwargs):
+        self.calls += 1
+        with torch.no_grad():  # each candidate is distinguishable
+            self.safe.pilco.controller.bias.fill_(float(self.calls))
+
+    def evaluate(self) -> tuple[float, list[float], float]:
+        self.evaluations += 1
+        return self.risks[self.evaluations - 1], [0.0], 1.0
+
+
+def test_accept_below_quarter_threshold_relaxes_penalty() -> None:
+    safe = SafePILCO(small_pilco(), RiskEstimator([HalfspaceConstraint([1.0], 5.0)]), 0.1, 10.0)
+    Scripted(safe, [0.01])
+    d = safe.optimize_policy()
+    assert d.accepted and d.executable and d.source == "accepted" and d.attempts == 1
+    assert d.penalty == 10.0 and safe.penalty == pytest.approx(7.5)
+
+
+def test_accept_above_quarter_threshold_keeps_penalty() -> None:
+    safe = SafePILCO(small_pilco(), RiskEstimator([HalfspaceConstraint([1.0], 5.0)]), 0.1, 10.0)
+    Scripted(safe, [0.05])
+    d = safe.optimize_policy()
+    assert d.accepted and safe.penalty == 10.0
+
+
+def test_rejections_raise_penalty_then_accept() -> None:
+    safe = SafePILCO(small_pilco(), RiskEstimator([HalfspaceConstraint([1.0], 5.0)]), 0.1, 10.0)
+    script = Scripted(safe, [0.5, 0.2, 0.09])
+    d = safe.optimize_policy()
+    assert d.accepted and d.attempts == 3 and script.calls == 3
+    assert d.candidate_risks == [0.5, 0.2, 0.09]
+    assert d.penalty == pytest.approx(10.0 * 1.5**2) and safe.penalty == pytest.approx(22.5)
+    assert (
+        float(safe.pilco.controller.bias.detach()) == 3.0
+    )  # the accepted candidate is in the controller
+
+
+def test_all_rejected_restores_last_accepted_or_nothing() -> None:
+    safe = SafePILCO(
+        small_pilco(), RiskEstimator([HalfspaceConstraint([1.0], 5.0)]), 0.1, 1.0, max_attempts=3
+    )
+    script = Scripted(safe, [0.01])
+    assert safe.optimize_policy().accepted  # candidate with bias 1 accepted
+    script.risks += [0.9, 0.8, 0.7, 0.05]  # three rejected candidates; the previous one: 0.05
+    d = safe.optimize_policy()
+    assert not d.accepted and d.executable and d.source == "previous"
+    assert float(safe.pilco.controller.bias.detach()) == 1.0
+    assert safe.penalty == pytest.approx(0.75 * 1.5**3)
+    # No accepted policy at all and no backup: nothing executable, pre-call parameters restored.
+    fresh = SafePILCO(
+        small_pilco(), RiskEstimator([HalfspaceConstraint([1.0], 5.0)]), 0.1, 1.0, max_attempts=2
+    )
+    Scripted(fresh, [0.9, 0.9])
+    before = float(fresh.pilco.controller.bias.detach())
+    d = fresh.optimize_policy()
+    assert not d.executable and d.source == "none" and math.isnan(d.risk)
+    assert float(fresh.pilco.controller.bias.detach()) == before
+
+
+def test_previous_policy_unsafe_under_new_model_is_not_kept() -> None:
+    safe = SafePILCO(
+        small_pilco(), RiskEstimator([HalfspaceConstraint([1.0], 5.0)]), 0.1, 1.0, max_attempts=1
+    )
+    script = Scripted(safe, [0.01])
+    safe.optimize_policy()
+    script.risks += [0.9, 0.5]  # new candidate 0.9 rejected; the previous one now at 0.5
+    d = safe.optimize_policy()
+    assert not d.executable and d.source == "none"
+
+
+def test_real_optimisation_rejects_an_impossible_constraint() -> None:
+    pilco = small_pilco()
+    # Safe only when x <= -50: every predicted state violates it with probability ~1.
+    safe = SafePILCO(
+        pilco, RiskEstimator([HalfspaceConstraint([1.0], -50.0)]), 0.05, 1.0, max_attempts=2
+    )
+    d = safe.optimize_policy(maxiter=5)
+    assert not d.accepted and not d.executable
+    assert all(r > 0.05 for r in d.candidate_risks)
+    assert safe.penalty == pytest.approx(1.5**2)
+
+
+def test_penalty_makes_the_policy_safer() -> None:
+    """A larger λ never increases the predicted risk of the optimised policy (same start)."""
+    risks = []
+    for lam in (0.0001, 100.0):
+        pilco = small_pilco(seed=2)
+        est = RiskEstimator([HalfspaceConstraint([1.0], 0.6)])
+        safe = SafePILCO(pilco, est, 0.5, lam, max_attempts=1)
+        pilco.optimize_policy(10, 1, objective=lambda s=safe, lam=lam: s.objective(lam))
+        risks.append(safe.evaluate()[0])
+    assert risks[1] < risks[0]
+
+
+def test_batched_restarts_reach_the_sequential_decision() -> None:
+    """With ``batched=True`` the penalised objective is evaluated for batches of restarts; each
+    restart runs its own L-BFGS, so the decision and the kept policy are the sequential ones."""
+    decisions, weights = [], []
+    for batched in (False, True):
+        pilco = small_pilco(seed=2)
+        est = RiskEstimator([HalfspaceConstraint([1.0], 0.6)])
+        safe = SafePILCO(pilco, est, 0.2, 1.0, max_attempts=3, batched=batched)
+        decisions.append(safe.optimize_policy(maxiter=8, restarts=3, seed=4))
+        weights.append(pilco.controller.weight.detach().clone())
+        assert pilco.controller.batch_size is None
+    seq, bat = decisions
+    assert (bat.accepted, bat.source, bat.attempts) == (seq.accepted, seq.source, seq.attempts)
+    # The batch's rounding (1e-13), amplified by 8 L-BFGS iterations, moves the costs by ~5e-7
+    # relative and the risk, a Gaussian tail of ~1e-5, by ~1e-4 relative. (One L-BFGS on the
+    # restarts' sum, as up to 50e9503, ended here at cost 2.96 and risk 0.095, not 2.56, 2e-5.)
+    assert bat.candidate_risks == pytest.approx(seq.candidate_risks, rel=1e-3)
+    assert bat.expected_cost == pytest.approx(seq.expected_cost, rel=1e-5)
+    torch.testing.assert_close(weights[1], weights[0], rtol=1e-4, atol=1e-8)
+
+
+def test_invalid_settings_are_named() -> None:
+    pilco = small_pilco()
+    est = RiskEstimator([HalfspaceConstraint([1.0], 0.0)])
+    for kwargs, name in [
+        ({"threshold": 0.0}, "threshold"),
+        ({"threshold": 0.1, "penalty": -1.0}, "penalty"),
+        ({"threshold": 0.1, "increase": 1.0}, "increase"),
+        ({"threshold": 0.1, "decrease": 0.0}, "decrease"),
+        ({"threshold": 0.1, "max_attempts": 0}, "max_attempts"),
+    ]:
+        with pytest.raises(ValueError, match=name):
+            SafePILCO(pilco, est, **kwargs)
+
+
+class StepCounter(gym.Wrapper):
+    steps = 0
+
+    def step(self, action):
+        StepCounter.steps += 1
+        return super().step(action)
+
+
+def test_loop_never_steps_the_environment_with_a_rejected_policy(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import safe_pilco.experiment.loop as loop
+    from safe_pilco.experiment.config import load_experiment
+    from safe_pilco.experiment.run_directory import read_metrics
+
+    real_make_env = loop.make_env
+    monkeypatch.setattr(loop, "make_env", lambda cfg: StepCounter(real_make_env(cfg)))
+    StepCounter.steps = 0
+    config = load_experiment(
+        "linear-cars",
+        [
+            "horizon=5",
+            "random_rollouts=1",
+            "iterations=2",
+            "controller.num_basis=4",
+            "policy.maxiter=3",
+            "policy.initial_restarts=1",
+            "model.restarts=1",
+            "model.maxiter=20",
+            "safety.max_attempts=2",
+            # unsafe unless car 1 is beyond 50 m: impossible within the horizon
+            'safety.constraints=[{type = "halfspace", a = [-1.0, 0.0, 0.0, 0.0], b = -50.0}]',
+        ],
+    )
+    rows = loop.run_experiment(config, tmp_path / "run", progress=lambda _m: None)
+    assert [r["kind"] for r in rows] == ["random", "rejected", "rejected"]
+    assert StepCounter.steps == 5  # only the random rollout's steps
+    assert [r["kind"] for r in read_metrics(tmp_path / "run")] == ["random", "rejected", "rejected"]
+    assert not (tmp_path / "run" / "episodes" / "001.npz").exists()
+    decisions = (tmp_path / "run" / "decisions.jsonl").read_text().splitlines()
+    assert len(decisions) == 2 and all('"executable": false' in d for d in decisions)
