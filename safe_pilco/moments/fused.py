@@ -8,21 +8,51 @@ cached on disk (in torch's extensions folder, ``$TORCH_EXTENSIONS_DIR`` or
 only import it. Where it cannot be built (no C++ compiler, no ``ninja``, a failed build) or
 ``SAFE_PILCO_NO_FUSED=1`` is set, :func:`load_fused` returns ``None`` and the library uses the
 pure-torch path (a warning with the reason is logged once).
+
+Several processes may need the kernel at once (a sweep, tests next to an experiment), and a
+build can be killed. The first-use build is therefore made safe as follows (see
+:func:`_build_locked`):
+
+* **Lock.** The build of ``<root>/<name>`` is done while holding an OS lock (``fcntl.flock``)
+  on ``<root>/<name>.lock``, which holds the builder's pid. The OS releases it when the holder
+  exits or dies, so there is no timeout and no age heuristic: a process that finds it held
+  waits, passively and for as long as the build takes, after saying once (through the logger,
+  and through ``say`` when called by :func:`load_announced`) ``waiting for process <pid> to
+  finish building the fused kernel in <root>/<name>``.
+* **Temporary folder, atomic move.** The holder compiles into a fresh private folder
+  ``<root>/<name>.building-XXXXXXXX`` (in a child Python process running torch's builder) and,
+  only once that succeeded, renames the folder to ``<root>/<name>`` (one ``rename``). So
+  ``<root>/<name>/<name>.so`` exists exactly when a build finished; nothing half-built is ever
+  found there. The library is then imported from that final place. A holder first removes
+  what killed builders left: their temporary folders of this build, an unfinished
+  ``<root>/<name>`` (from an older in-place build) and torch's own ``lock`` file (stale by
+  construction while the flock is held). When a builder is interrupted (or, on Linux,
+  killed), its child stops ninja and the compilers too (see ``_COMPILE_SCRIPT``).
+
+The lock needs ``fcntl`` (POSIX: Linux, macOS); where it is missing the build fails and the
+kernel is reported unavailable.
 """
 
 from __future__ import annotations
 
 import hashlib
+import importlib.util
+import json
 import logging
 import os
 import shutil
+import signal
+import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from contextvars import ContextVar
 from pathlib import Path
 from types import ModuleType
+from typing import TypeVar
 
 import torch
 from torch import Tensor
@@ -59,6 +89,15 @@ _loaded = False
 _module: ModuleType | None = None
 _reason: str | None = None
 _build_seconds: float | None = None
+#: Where :func:`load_fused` also tells what it waits for (set by :func:`load_announced`).
+_announce: ContextVar[Callable[[str], None] | None] = ContextVar(
+    "safe_pilco_fused_announce", default=None
+)
+#: Suffix of the built library (torch's ``LIB_EXT`` on POSIX systems).
+_LIB_SUFFIX = ".so"
+#: Infix of the temporary build folders: ``<root>/<name>.building-XXXXXXXX``.
+_TEMP_INFIX = ".building-"
+_T = TypeVar("_T")
 
 
 def _simd_flags() -> list[str]:
@@ -167,10 +206,6 @@ def _missing_tool() -> str | None:
     return None
 
 
-#: A build lock older than this (seconds) is taken to be left by a killed build and removed.
-STALE_LOCK_SECONDS = 300.0
-
-
 def _build_directory(name: str) -> Path:
     """``$SAFE_PILCO_BUILD_DIR/name``, else torch's folder for the extension ``name``."""
     from torch.utils import cpp_extension
@@ -184,46 +219,268 @@ def _build_directory(name: str) -> Path:
         return Path(cpp_extension.get_default_build_root()) / name
 
 
-def _clear_stale_lock(build_dir: Path, max_age: float = STALE_LOCK_SECONDS) -> None:
-    """Wait for a build lock (``build_dir/lock``) to go; remove it once it is ``max_age`` old.
-
-    torch's builder waits for that file forever, and a build that was killed leaves it behind.
-    """
-    lock = build_dir / "lock"
-    while True:
-        try:
-            age = time.time() - lock.stat().st_mtime
-        except FileNotFoundError:
-            return
-        if age > max_age:
-            _log.warning("removing the stale build lock %s (%.0f s old)", lock, age)
-            lock.unlink(missing_ok=True)
-            return
-        time.sleep(min(1.0, max_age - age + 0.01))
-
-
 def _build_target(flags: list[str]) -> tuple[str, Path]:
     """The build's name for ``flags`` and the folder it is built into."""
     name = _extension_name(flags)
     return name, _build_directory(name)
 
 
-def _build() -> ModuleType:
-    from torch.utils import cpp_extension
+def _library_path(folder: Path, name: str | None = None) -> Path:
+    """The library of the build ``name`` (default: the folder's name) in ``folder``."""
+    return folder / f"{folder.name if name is None else name}{_LIB_SUFFIX}"
 
-    flags = compile_flags()
-    name, build_dir = _build_target(flags)
-    build_dir.mkdir(parents=True, exist_ok=True)
-    _clear_stale_lock(build_dir)
+
+def _is_finished(build_dir: Path) -> bool:
+    """Whether ``build_dir`` holds a finished build (its library only ever arrives with the
+    folder's atomic move into place)."""
+    return _library_path(build_dir).is_file()
+
+
+def _lock_path(build_dir: Path) -> Path:
+    """The lock file of the build ``build_dir``: ``<root>/<name>.lock``, beside the folder."""
+    return build_dir.with_name(build_dir.name + ".lock")
+
+
+def _say(message: str, say: Callable[[str], None] | None) -> None:
+    """Log ``message`` and pass it to ``say`` when given (logged at INFO then, since ``say``
+    shows it; at WARNING otherwise, so that a long wait is explained without any setup)."""
+    _log.log(logging.INFO if say is not None else logging.WARNING, "%s", message)
+    if say is not None:
+        say(message)
+
+
+def _holder(fd: int) -> str:
+    """The process holding the lock whose file is open as ``fd``, as words (``process 1234``).
+
+    The holder writes its pid right after taking the lock; a reader may come in between, so an
+    empty file is read again for up to a second."""
+    deadline = time.monotonic() + 1.0
+    while True:
+        text = os.pread(fd, 64, 0).decode(errors="replace").strip()
+        if text.isdigit():
+            return f"process {text}"
+        if time.monotonic() > deadline:
+            return "another process"
+        time.sleep(0.05)
+
+
+def _try_lock(fd: int) -> bool:
+    """Take the exclusive flock on ``fd`` if it is free; whether it was taken."""
+    import fcntl
+
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return False
+    return True
+
+
+@contextmanager
+def _build_lock(build_dir: Path, say: Callable[[str], None] | None = None) -> Iterator[str | None]:
+    """Hold the build's flock (``<root>/<name>.lock``) for the body; yields whom it waited for
+    (``"process 1234"``), or ``None`` when it was free.
+
+    Where another process holds it, one line says so (see :func:`_say`) and the wait is a
+    blocking ``flock``: no timeout, since the OS releases the lock when its holder exits or
+    dies, however long its build takes. The holder's pid is in the file while it holds it."""
+    import fcntl
+
+    path = _lock_path(build_dir)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+    try:
+        waited_for = None
+        if not _try_lock(fd):
+            waited_for = _holder(fd)
+            if not _try_lock(fd):
+                _say(
+                    f"waiting for {waited_for} to finish building the fused kernel in {build_dir}",
+                    say,
+                )
+                fcntl.flock(fd, fcntl.LOCK_EX)
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        try:
+            yield waited_for
+        finally:
+            os.ftruncate(fd, 0)
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def _remove_leftovers(build_dir: Path) -> None:
+    """Remove what killed builds of ``build_dir`` left (only while holding its lock): their
+    temporary folders and an unfinished ``build_dir`` (from an in-place build of an older
+    version, or the empty folder torch's ``_get_build_directory`` makes)."""
+    for folder in build_dir.parent.glob(build_dir.name + _TEMP_INFIX + "*"):
+        _log.info("removing %s, left by a build that did not finish", folder)
+        shutil.rmtree(folder, ignore_errors=True)
+    if build_dir.is_dir() and not _is_finished(build_dir):
+        if any(build_dir.iterdir()):
+            _log.info("removing the unfinished build folder %s", build_dir)
+        shutil.rmtree(build_dir)
+
+
+def _compile_into_place(build_dir: Path, compile_fn: Callable[[Path], None]) -> None:
+    """``compile_fn(folder)`` into a fresh temporary folder beside ``build_dir``; once it has
+    left the library there, the folder becomes ``build_dir`` by one atomic rename. On any
+    failure (or interruption) the temporary folder is removed and ``build_dir`` left absent."""
+    name = build_dir.name
+    folder = Path(tempfile.mkdtemp(prefix=name + _TEMP_INFIX, dir=build_dir.parent))
+    try:
+        folder.chmod(0o755)  # mkdtemp's is 0o700; the cache stays readable as torch's is
+        compile_fn(folder)
+        if not _library_path(folder, name).is_file():
+            raise RuntimeError(f"the build left no {name}{_LIB_SUFFIX} in {folder}")
+        os.replace(folder, build_dir)  # build_dir is absent or empty (see _remove_leftovers)
+    except BaseException:
+        shutil.rmtree(folder, ignore_errors=True)
+        raise
+
+
+def _build_locked(
+    build_dir: Path,
+    compile_fn: Callable[[Path], None],
+    load_fn: Callable[[Path], _T],
+    say: Callable[[str], None] | None = None,
+) -> _T:
+    """``load_fn(library)`` of the finished build ``build_dir``, building it first if needed.
+
+    A finished build (``build_dir/<name>.so``, ``name = build_dir.name``) is loaded at once.
+    Otherwise, under the build's lock (see :func:`_build_lock`; a wait is announced through
+    ``say``), and unless the process that held it finished the build meanwhile: the leftovers
+    of killed builds are removed, ``compile_fn(folder)`` must leave ``<name>.so`` in the fresh
+    temporary ``folder``, which is then moved into place (see :func:`_compile_into_place`). The
+    library is loaded from ``build_dir`` while the lock is still held.
+    """
+    if _is_finished(build_dir):
+        return load_fn(_library_path(build_dir))
+    with _build_lock(build_dir, say) as waited_for:
+        if not _is_finished(build_dir):
+            if waited_for is not None:
+                _say(f"{waited_for} left no finished build; building it here", say)
+            _remove_leftovers(build_dir)
+            _compile_into_place(build_dir, compile_fn)
+        else:
+            (build_dir / "lock").unlink(missing_ok=True)  # torch's, stale by construction
+        return load_fn(_library_path(build_dir))
+
+
+#: Run by a child Python process (argv: the keyword arguments of torch's builder as JSON, the
+#: parent's pid): torch's builder, which also imports the library there (a check that it loads).
+#: The child leads its own process group, with ninja; ninja runs each compiler in a group of its
+#: own and stops them when it gets SIGTERM (not SIGKILL). When the parent dies the kernel sends
+#: the child SIGTERM (``PR_SET_PDEATHSIG``, Linux), on which it sends SIGTERM to its group and
+#: exits; so a killed builder leaves no compilers running beside the next build.
+_COMPILE_SCRIPT = """
+import ctypes, json, os, signal, sys
+def stop(*_):
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    os.killpg(0, signal.SIGTERM)
+    os._exit(1)
+signal.signal(signal.SIGTERM, stop)
+try:
+    ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+except (AttributeError, OSError):
+    pass
+if os.getppid() != int(sys.argv[2]):
+    stop()
+from torch.utils import cpp_extension
+try:
+    cpp_extension.load(**json.loads(sys.argv[1]))
+except Exception as exc:
+    sys.stderr.write(f"{type(exc).__name__}: {exc}")
+    sys.exit(1)
+"""
+
+
+def _compile_extension(
+    name: str, sources: list[Path], cflags: list[str], ldflags: list[str], folder: Path
+) -> None:
+    """Compile the extension ``name`` from ``sources`` into ``folder`` (``folder/<name>.so``).
+
+    Torch's builder runs in a child Python process: it imports what it builds, and the library
+    is to be imported from its final place only, after the move (a Python extension cannot be
+    imported twice in one process from two paths). Its output is in the error of a failed build.
+    The child, ninja and the compilers are stopped when this process is interrupted or dies.
+    """
+    kwargs = {
+        "name": name,
+        "sources": [str(p) for p in sources],
+        "extra_cflags": cflags,
+        "extra_ldflags": ldflags,
+        "build_directory": str(folder),
+        "verbose": False,
+    }
+    command = [sys.executable, "-c", _COMPILE_SCRIPT, json.dumps(kwargs), str(os.getpid())]
     with _ninja_on_path():
-        return cpp_extension.load(
-            name=name,
-            sources=[str(p) for p in _SOURCES],
-            extra_cflags=flags,
-            extra_ldflags=_openmp_flags(),
-            build_directory=str(build_dir),
-            verbose=False,
+        child = subprocess.Popen(
+            command,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            start_new_session=True,
         )
+    try:
+        out, err = child.communicate()
+    except BaseException:  # KeyboardInterrupt and the like: stop the whole build
+        _stop_build(child)
+        raise
+    if child.returncode != 0:
+        output = (err or out).strip()
+        if len(output) > 6000:  # the error's start and the compiler's last words
+            output = output[:1000] + "\n[...]\n" + output[-5000:]
+        raise RuntimeError(f"compiling {name} failed (exit {child.returncode}): {output}")
+
+
+def _stop_build(child: subprocess.Popen[str]) -> None:
+    """Stop the build run by ``child`` (see ``_COMPILE_SCRIPT``): SIGTERM to its process group,
+    which ninja passes on to the compilers; SIGKILL if it has not stopped after ten seconds."""
+    try:
+        os.killpg(child.pid, signal.SIGTERM)
+        child.wait(timeout=10.0)
+    except subprocess.TimeoutExpired:
+        os.killpg(child.pid, signal.SIGKILL)
+        child.wait()
+    except ProcessLookupError:  # already gone
+        child.wait()
+
+
+def _import_library(name: str, library: Path) -> ModuleType:
+    """Import the extension module ``name`` from ``library`` (its ``PyInit_<name>``: torch's
+    builder compiles with ``-DTORCH_EXTENSION_NAME=<name>``, which the sources' ``PYBIND11_MODULE``
+    uses)."""
+    spec = importlib.util.spec_from_file_location(name, library)
+    if spec is None or spec.loader is None:
+        raise ImportError(f"cannot import {name} from {library}")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _build_and_load(
+    build_dir: Path,
+    sources: list[Path],
+    cflags: list[str],
+    ldflags: list[str],
+    say: Callable[[str], None] | None = None,
+) -> ModuleType:
+    """The extension ``build_dir.name`` from ``sources``, built (safely between processes, see
+    :func:`_build_locked`) into ``build_dir`` unless it is there, then imported from there."""
+    name = build_dir.name
+    return _build_locked(
+        build_dir,
+        lambda folder: _compile_extension(name, sources, cflags, ldflags, folder),
+        lambda library: _import_library(name, library),
+        say,
+    )
+
+
+def _build() -> ModuleType:
+    flags = compile_flags()
+    _, build_dir = _build_target(flags)
+    return _build_and_load(build_dir, list(_SOURCES), flags, _openmp_flags(), _announce.get())
 
 
 def _apply_isa_request(module: ModuleType) -> None:
@@ -318,28 +575,42 @@ def release_pools() -> int:
 
 def is_built() -> bool:
     """Whether :func:`load_fused` needs no compilation: the kernel is loaded already, disabled
-    (``SAFE_PILCO_NO_FUSED``), or its library for this source, torch, Python and environment is in
-    the build folder. Builds nothing and imports no kernel."""
+    (``SAFE_PILCO_NO_FUSED``), or a finished build of it for this source, torch, Python and
+    environment is in the build folder (a build in progress or one that was killed does not
+    count). Builds nothing and imports no kernel."""
     if _loaded or _disabled():
         return True
-    name, folder = _build_target(compile_flags())
-    return any((folder / f"{name}{suffix}").is_file() for suffix in (".so", ".pyd"))
+    _, folder = _build_target(compile_flags())
+    return _is_finished(folder)
 
 
 def load_announced(say: Callable[[str], None]) -> ModuleType | None:
     """:func:`load_fused`, telling ``say`` when the kernel has to be compiled first (a few
-    minutes), and then how long that took or why the kernel is unavailable; silent when
-    :func:`is_built`. For the long-running entry points (the learning loop, the demo), so that
-    the wait is explained and not counted in the first policy search's time."""
+    minutes), whom it waits for when another process is compiling it (``waiting for process
+    1234 to finish building the fused kernel in <folder>``), and then how long that took or why
+    the kernel is unavailable; silent when :func:`is_built`. For the long-running entry points
+    (the learning loop, the demo), so that the wait is explained and not counted in the first
+    policy search's time."""
     if is_built():
         return load_fused()
     say(
         "building the fused C++ kernel (first use with this source, torch and Python: a few "
         "minutes; cached afterwards)"
     )
-    module = load_fused()
+    told: list[str] = []
+
+    def tell(message: str) -> None:
+        told.append(message)
+        say(message)
+
+    token = _announce.set(tell)
+    try:
+        module = load_fused()
+    finally:
+        _announce.reset(token)
     if module is not None:
-        say(f"fused kernel built in {build_seconds():.0f} s")
+        verb = "ready" if told else "built"  # told: it waited for another process's build
+        say(f"fused kernel {verb} in {build_seconds():.0f} s")
     else:
         say(f"fused kernel unavailable ({unavailable_reason()}); using the pure-torch path")
     return module
@@ -356,7 +627,8 @@ def unavailable_reason() -> str | None:
 
 
 def build_seconds() -> float | None:
-    """Seconds the first :func:`load_fused` of this process spent building or loading."""
+    """Seconds the first :func:`load_fused` of this process spent building or loading (and
+    waiting for another process's build)."""
     return _build_seconds
 
 

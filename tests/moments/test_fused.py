@@ -11,7 +11,6 @@ import os
 import subprocess
 import sys
 import textwrap
-import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from types import ModuleType
@@ -439,20 +438,6 @@ def test_missing_ninja_falls_back(monkeypatch):
     monkeypatch.delenv(fused.ENV_DISABLE, raising=False)
     assert fused.load_fused() is None
     assert "ninja" in (fused.unavailable_reason() or "")
-
-
-def test_stale_build_lock_is_removed_and_a_fresh_one_waited_for(tmp_path):
-    lock = tmp_path / "lock"
-    lock.touch()
-    old = time.time() - 2 * fused.STALE_LOCK_SECONDS
-    os.utime(lock, (old, old))
-    fused._clear_stale_lock(tmp_path)
-    assert not lock.exists()
-    lock.touch()  # a live build's lock: waited for until it is max_age old, then removed
-    start = time.perf_counter()
-    fused._clear_stale_lock(tmp_path, max_age=0.3)
-    assert not lock.exists() and time.perf_counter() - start >= 0.3
-    fused._clear_stale_lock(tmp_path)  # no lock: returns at once
 
 
 def test_env_var_disables_fused_kernel_in_subprocess(tmp_path):
