@@ -13,8 +13,8 @@ the same machine. It prints the medians and the largest difference of the predic
         [--features none] [--state-dim 4] [--basis 50] [--horizon 40] [--restarts 1]
         [--threads 2] [--out FILE]
 
-``--restarts R`` times a batch of R controllers (``Controller.batched``, as the batched policy
-search propagates them) instead of one.
+``--restarts R`` times a batch of R controllers (``Controller.batched``, the kernel's leading
+controller dimension) instead of one.
 
 Builds from before the fused rollout read state features (be2dd06 and older) take the plain
 state only (``--features none``).

@@ -15,10 +15,10 @@ from torch import Tensor
 
 from ._validation import as_tensor, check_gaussian
 from .errors import NumericalError
-from .lockstep import Evaluation, Evaluator, lockstep_lbfgs
 from .models.mgpr import MGPR, FitResult
 from .moments.fused_step import fused_propagate_step, fused_rollout
 from .moments.se import SETerms, se_moment_match_factor
+from .optim import Evaluate, Evaluation, minimize_lbfgs
 from .policy.controllers import Controller, MomentFn
 from .policy.costs import Cost
 from .policy.features import StateFeatures, select
@@ -162,9 +162,6 @@ class PolicyResult:
         restart_costs: final objective of every restart (``inf`` for a failed one).
         best_restart: index of the kept restart.
         evaluations: objective/gradient evaluations over all restarts (line searches included).
-        propagations: the propagations with a gradient that computed them: ``evaluations``
-            sequentially; with ``batched=True``, one per lockstep round (each gathers every
-            unfinished restart).
         seconds: wall time of the search.
         messages: the numerical problems met, one per restart that had any.
     """
@@ -173,20 +170,14 @@ class PolicyResult:
     restart_costs: list[float]
     best_restart: int
     evaluations: int
-    propagations: int
     seconds: float
     messages: list[str] = field(default_factory=list)
 
     def __str__(self) -> str:
         costs = ", ".join(f"{c:.4f}" for c in self.restart_costs)
-        batched = (
-            f" in {self.propagations} batched propagations"
-            if self.propagations != self.evaluations
-            else ""
-        )
         return (
             f"policy search: expected cost {self.expected_cost:.4f} (restart {self.best_restart} "
-            f"of [{costs}]), {self.evaluations} evaluations{batched}, {self.seconds:.1f} s"
+            f"of [{costs}]), {self.evaluations} evaluations, {self.seconds:.1f} s"
         )
 
 
@@ -396,7 +387,6 @@ class PILCO:
         seed: int | None = None,
         verbose: bool = False,
         objective: Callable[[], Tensor] | None = None,
-        batched: bool = False,
     ) -> PolicyResult:
         """Minimise the expected cost over the controller's parameters with L-BFGS.
 
@@ -404,16 +394,10 @@ class PILCO:
         one (:class:`~safe_pilco.safety.SafePILCO`); it returns one value per initial distribution
         ``(...)`` (a scalar is fine), averaged here, and may raise :class:`NumericalError`.
 
-        Each restart runs its own L-BFGS (strong-Wolfe line search, at most ``maxiter``
+        The restarts run one after the other, each its own L-BFGS
+        (:func:`~safe_pilco.optim.minimize_lbfgs`: strong-Wolfe line search, at most ``maxiter``
         iterations). Restart 0 starts from the current parameters, later restarts from
-        ``controller.randomize()``. ``batched=True`` runs the restarts in lockstep
-        (:func:`~safe_pilco.lockstep.lockstep_lbfgs`): whenever every unfinished restart waits
-        for a value, one propagation of a batch of controllers (:meth:`Controller.batched`)
-        evaluates them all, and the objective then returns ``(k, ...)`` for the ``k``
-        unfinished restarts. Each restart follows the same path as in the sequential mode; only
-        the rounding of the batched evaluation differs. When a batched evaluation fails
-        (:class:`NumericalError`), its restarts are evaluated one by one, so that one failing
-        restart does not stop the others.
+        ``controller.randomize()`` (drawn in order from ``seed``).
 
         The gradient flows through the whole propagation (autograd). The restart with the
         lowest final objective is kept (a copy of its parameters); a restart whose objective or
@@ -426,34 +410,21 @@ class PILCO:
         start = time.perf_counter()
         gen = torch.Generator().manual_seed(seed) if seed is not None else None
         options = {**_POLICY_LBFGS, "max_iter": maxiter}
-        single = self.controller
-        names = _trainable_names(single)
-        if batched and restarts > 1:
-            batch = single.batched(restarts, gen)
-            starts = [[getattr(batch, name)[r].detach() for name in names] for r in range(restarts)]
-            try:
-                search = lockstep_lbfgs(starts, self._batch_evaluator(batch, objective), **options)
-            finally:
-                self.controller = single
+        controller = self.controller
+        names = _trainable_names(controller)
+        evaluate = self._evaluator(objective)
+        states, runs = [], []
+        for r in range(restarts):
+            if r > 0:
+                controller.randomize(gen)
+            run = minimize_lbfgs(
+                [getattr(controller, name).detach() for name in names], evaluate, **options
+            )
             with torch.no_grad():
-                for r, run in enumerate(search.runs):
-                    for name, value in zip(names, run.point, strict=True):
-                        getattr(batch, name)[r].copy_(value)
-            states = [batch.select(r) for r in range(restarts)]
-            runs = search.runs
-        else:
-            states, runs = [], []
-            evaluate = self._single_evaluator(objective)
-            for r in range(restarts):
-                if r > 0:
-                    single.randomize(gen)
-                begin = [getattr(single, name).detach() for name in names]
-                run = lockstep_lbfgs([begin], evaluate, **options).runs[0]
-                with torch.no_grad():
-                    for name, value in zip(names, run.point, strict=True):
-                        getattr(single, name).copy_(value)
-                states.append(copy.deepcopy(single.state_dict()))
-                runs.append(run)
+                for name, value in zip(names, run.point, strict=True):
+                    getattr(controller, name).copy_(value)
+            states.append(copy.deepcopy(controller.state_dict()))
+            runs.append(run)
         costs = [run.value for run in runs]
         messages = [
             f"restart {r}: {run.problem} (rolled back to the last finite parameters)"
@@ -469,71 +440,24 @@ class PILCO:
                 "PILCO.optimize_policy: every restart failed: " + "; ".join(messages)
             )
         evaluations = sum(run.evaluations for run in runs)
-        propagations = search.calls if batched and restarts > 1 else evaluations
-        return self._keep(states[best], best, costs, (evaluations, propagations), start, messages)
+        return self._keep(states[best], best, costs, evaluations, start, messages)
 
-    def _single_evaluator(self, objective: Callable[[], Tensor] | None) -> Evaluator:
-        """:data:`~safe_pilco.lockstep.Evaluator` of one restart on the (unbatched) controller:
-        the point is written into its parameters."""
+    def _evaluator(self, objective: Callable[[], Tensor] | None) -> Evaluate:
+        """:data:`~safe_pilco.optim.Evaluate` of the policy search: the point is written into
+        the controller's parameters, and the objective and its gradient taken there."""
         params = [getattr(self.controller, name) for name in _trainable_names(self.controller)]
 
-        def evaluate(
-            indices: list[int], points: list[list[Tensor]], with_grad: bool
-        ) -> list[Evaluation]:
+        def evaluate(point: list[Tensor], with_grad: bool) -> Evaluation:
             with torch.no_grad():
-                for p, value in zip(params, points[0], strict=True):
+                for p, value in zip(params, point, strict=True):
                     p.copy_(value)
             value = self._objective_or_none(objective)
             if value is None:
-                return [None]
+                return None
             if not with_grad:
-                return [(value.detach(), None)]
+                return value.detach(), None
             grads = torch.autograd.grad(value, params, allow_unused=True)
-            return [(value.detach(), _zeros_for_unused(grads, params))]
-
-        return evaluate
-
-    def _batch_evaluator(
-        self, batch: Controller, objective: Callable[[], Tensor] | None
-    ) -> Evaluator:
-        """:data:`~safe_pilco.lockstep.Evaluator` of a lockstep search: the restarts asked for
-        are written into a batch of that many controllers (one per set of restarts, made once
-        from ``batch``) and propagated together; leaves ``self.controller`` on that batch."""
-        names = _trainable_names(batch)
-        subsets: dict[tuple[int, ...], Controller] = {}
-
-        def evaluate(
-            indices: list[int], points: list[list[Tensor]], with_grad: bool
-        ) -> list[Evaluation]:
-            key = tuple(indices)
-            if key not in subsets:
-                subsets[key] = batch.subset(indices)
-            sub = subsets[key]
-            params = [getattr(sub, name) for name in names]
-            with torch.no_grad():
-                for j, point in enumerate(points):
-                    for p, value in zip(params, point, strict=True):
-                        p[j].copy_(value)
-            self.controller = sub
-            values = self._per_restart(objective)
-            if values is None:  # isolate the restart(s) that failed
-                if len(indices) == 1:
-                    return [None]
-                return [
-                    evaluate([i], [point], with_grad)[0]
-                    for i, point in zip(indices, points, strict=True)
-                ]
-            finite = torch.isfinite(values)
-            grads: list[Tensor] = []
-            if with_grad and bool(finite.any()):
-                raw = torch.autograd.grad(values[finite].sum(), params, allow_unused=True)
-                grads = _zeros_for_unused(raw, params)
-            return [
-                None
-                if not bool(finite[j])
-                else (values[j].detach(), [g[j] for g in grads] if with_grad else None)
-                for j in range(len(indices))
-            ]
+            return value.detach(), _zeros_for_unused(grads, params)
 
         return evaluate
 
@@ -542,7 +466,7 @@ class PILCO:
         state: dict[str, Tensor],
         best: int,
         costs: list[float],
-        counts: tuple[int, int],
+        evaluations: int,
         start: float,
         messages: list[str],
     ) -> PolicyResult:
@@ -553,8 +477,7 @@ class PILCO:
             expected_cost=costs[best],
             restart_costs=costs,
             best_restart=best,
-            evaluations=counts[0],
-            propagations=counts[1],
+            evaluations=evaluations,
             seconds=time.perf_counter() - start,
             messages=messages,
         )
@@ -570,24 +493,14 @@ class PILCO:
                 f"parameters {bad}; refusing to return a NaN policy ({'; '.join(messages)})"
             )
 
-    def _per_restart(self, objective: Callable[[], Tensor] | None = None) -> Tensor | None:
-        """The objective averaged over the initial distributions: a scalar, or ``(R,)`` for a
-        batch of ``R`` controllers; ``None`` when it cannot be evaluated."""
+    def _objective_or_none(self, objective: Callable[[], Tensor] | None = None) -> Tensor | None:
+        """The objective averaged over the initial distributions (a scalar), or ``None``: not
+        finite, or it could not be evaluated (:class:`NumericalError`, ``LinAlgError``)."""
         try:
             value = objective() if objective is not None else self.expected_cost()
         except (NumericalError, torch.linalg.LinAlgError):
             return None
-        if self.controller.batch_size is None:
-            return value.mean()
-        return value.reshape(self.controller.batch_size, -1).mean(-1)
-
-    def _objective_or_none(self, objective: Callable[[], Tensor] | None = None) -> Tensor | None:
-        """The scalar objective of an unbatched controller, or ``None`` (not finite, or it could
-        not be evaluated)."""
-        value = self._per_restart(objective)
-        if value is None:
-            return None
-        value = value.sum()
+        value = value.mean()
         return value if bool(torch.isfinite(value)) else None
 
 

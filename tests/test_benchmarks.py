@@ -155,33 +155,6 @@ def test_propagation_benchmark_takes_the_state_dim_and_the_controller_size(tmp_p
     assert bad.returncode == 2 and "--state-dim: expected >= 2" in bad.stderr
 
 
-def test_restarts_benchmark_compares_equal_searches(tmp_path):
-    """A tiny run: both modes do the same restart-evaluations and reach the same costs (the
-    batched search runs each restart's own L-BFGS), in fewer batched propagations."""
-    out = tmp_path / "restarts.json"
-    cmd = [sys.executable, str(REPO / "benchmarks" / "bench_restarts.py"), "--n", "20"]
-    cmd += ["--restarts", "1", "3", "--maxiter", "3", "--horizon", "3", "--repeats", "1"]
-    cmd += ["--threads", "1", "--out", str(out)]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
-    assert done.returncode == 0, done.stderr
-    result = json.loads(out.read_text())
-    one, row = result["rows"]
-    assert (one["restarts"], row["restarts"]) == (1, 3)
-    (step,) = result["marginal"]  # the batch's cost per added restart, from R = 1 to R = 3
-    added = (row["eval_batched_s"] - one["eval_batched_s"]) / 2
-    assert (step["from"], step["to"]) == (1, 3)
-    assert step["batched_s_per_added_restart"] == pytest.approx(added, rel=1e-12)
-    assert step["sequential_s_per_restart"] == pytest.approx(row["eval_sequential_s"] / 3)
-    bound = step["sequential_s_per_restart"] / added if added > 0 else float("inf")
-    assert step["gain_bound"] == pytest.approx(bound)
-    assert "s per added restart" in done.stdout
-    seq, bat = row["search_sequential"], row["search_batched"]
-    assert seq["evaluations"] == bat["evaluations"] == seq["propagations"]
-    assert bat["propagations"] < bat["evaluations"]
-    assert row["search_restart_cost_max_rel_gap"] < 1e-6
-    assert "restart costs differ by <=" in done.stdout
-
-
 def test_fit_benchmark_times_both_gradients_and_a_fit(tmp_path):
     out = tmp_path / "fit.json"
     cmd = [sys.executable, str(REPO / "benchmarks" / "bench_fit.py"), "--sizes", "30"]

@@ -55,6 +55,6 @@ def test_expected_cost_and_gradient_on_cuda_match_the_cpu(sparse: bool) -> None:
 def test_fit_and_policy_search_on_cuda() -> None:
     pilco = _problem("cuda", sparse=False)
     pilco.model.fit(restarts=2, maxiter=10, seed=0)
-    result = pilco.optimize_policy(maxiter=5, restarts=2, seed=0, batched=True)
+    result = pilco.optimize_policy(maxiter=5, restarts=2, seed=0)
     assert result.expected_cost < float("inf")
     assert next(pilco.controller.parameters()).device.type == "cuda"

@@ -314,13 +314,19 @@ def test_non_finite_controller_parameters_raise_numerical_error_not_linalg_error
     assert pilco._objective_or_none() is None
 
 
-# ------------------------------------------------------------------------ batched restarts
+# --------------------------------------------------------------- a batch of controllers
+def _one_of(batch, r):
+    """Controller ``r`` of a batch (unbatched shapes)."""
+    names = {name for name, _ in batch.named_parameters()}
+    return {k: (v[r] if k in names else v).detach().clone() for k, v in batch.state_dict().items()}
+
+
 def _looped_costs(pilco, batch):
     out = []
     single = pilco.controller
     for r in range(batch.batch_size):
         c = copy.deepcopy(single)
-        c.load_state_dict(batch.select(r))
+        c.load_state_dict(_one_of(batch, r))
         pilco.controller = c
         out.append(pilco.expected_cost())
     pilco.controller = single
@@ -329,6 +335,8 @@ def _looped_costs(pilco, batch):
 
 @pytest.mark.parametrize("family", ["linear", "rbf"])
 def test_batched_controllers_match_the_loop_in_value_and_gradient(make_mgpr, family):
+    """A batch of controllers (the fused kernel's leading controller dimension) propagates as
+    its controllers one by one."""
     gen = torch.Generator().manual_seed(3)
     ctrl = (
         LinearController(2, 1, 1.5, generator=gen)
@@ -350,135 +358,87 @@ def test_batched_controllers_match_the_loop_in_value_and_gradient(make_mgpr, fam
     assert value.shape == (3, 2)
     looped = _looped_costs(pilco, batch)
     torch.testing.assert_close(value, looped, rtol=1e-12, atol=1e-12)
-    # the gradient of the sum holds each restart's own gradient
+    # the gradient of the sum holds each controller's own gradient
     weights = torch.tensor([[1.0, 2.0], [0.5, -1.0], [3.0, 0.25]], dtype=DT)
     grads = torch.autograd.grad((value * weights).sum(), list(batch.parameters()))
     for r in range(3):
         c = copy.deepcopy(ctrl)
-        c.load_state_dict(batch.select(r))
+        c.load_state_dict(_one_of(batch, r))
         pilco.controller = c
         own = torch.autograd.grad((pilco.expected_cost() * weights[r]).sum(), list(c.parameters()))
         for g_batch, g_own in zip(grads, own, strict=True):
             torch.testing.assert_close(g_batch[r], g_own, rtol=1e-10, atol=1e-12)
     pilco.controller = ctrl
-    # restart 0 of the batch is the controller itself; batched actions match the loop too
+    # controller 0 of the batch is the controller itself; batched actions match the loop too
     for name, p in ctrl.named_parameters():
         torch.testing.assert_close(dict(batch.named_parameters())[name][0], p)
     x = torch.randn(3, 5, 2, generator=gen, dtype=DT)
     for r in range(3):
         c = copy.deepcopy(ctrl)
-        c.load_state_dict(batch.select(r))
+        c.load_state_dict(_one_of(batch, r))
         torch.testing.assert_close(batch(x)[r], c(x[r]), rtol=1e-12, atol=1e-12)
-
-
-def test_batched_restarts_start_where_sequential_restarts_start():
-    pilco = _toy_linear_system()
-    batch = pilco.controller.batched(3, torch.Generator().manual_seed(4))
-    seq = copy.deepcopy(pilco.controller)
-    gen = torch.Generator().manual_seed(4)
-    for r in range(3):
-        if r > 0:
-            seq.randomize(gen)
-        torch.testing.assert_close(batch.select(r)["weight"], seq.weight.detach())
-
-
-def test_optimize_policy_batched_keeps_the_best_restart_and_finds_the_gain():
-    pilco = _toy_linear_system()
-    result = pilco.optimize_policy(maxiter=30, restarts=3, seed=1, batched=True)
-    assert pilco.controller.batch_size is None
-    assert len(result.restart_costs) == 3
-    assert result.expected_cost == min(result.restart_costs)
-    with torch.no_grad():
-        after = float(pilco.expected_cost())
-    assert after == pytest.approx(result.expected_cost, rel=1e-12, abs=0)
-    assert result.expected_cost < 0.01
-    assert float(pilco.controller.weight.detach()) == pytest.approx(-2.0, abs=0.1)
-
-
-@pytest.mark.parametrize("family", ["linear", "rbf"])
-def test_batched_restarts_follow_the_sequential_restarts(make_mgpr, family):
-    """Each restart of the lockstep search runs its own L-BFGS: the same evaluations, costs and
-    parameters as the sequential search from the same starts, up to the batch's rounding."""
-    if family == "linear":
-        runs = [_toy_linear_system() for _ in range(2)]
-    else:
-        runs = []
-        for _ in range(2):
-            ctrl = RBFController(2, 1, 6, 1.5, generator=torch.Generator().manual_seed(3))
-            m0 = torch.tensor([[0.3, -0.2], [-0.1, 0.4]], dtype=DT)
-            runs.append(_pilco(make_mgpr, ctrl, horizon=4, m0=m0))
-    sizes: list[int | None] = []
-
-    def objective_of(pilco):
-        def objective():
-            sizes.append(pilco.controller.batch_size)
-            return pilco.expected_cost()
-
-        return objective
-
-    seq = runs[0].optimize_policy(maxiter=6, restarts=3, seed=2, objective=objective_of(runs[0]))
-    assert set(sizes) == {None}
-    sizes.clear()
-    bat = runs[1].optimize_policy(
-        maxiter=6, restarts=3, seed=2, objective=objective_of(runs[1]), batched=True
-    )
-    assert sizes[0] == 3 and None not in sizes  # batched evaluations, gathered
-    assert bat.evaluations == seq.evaluations == seq.propagations
-    # one gathered evaluation per round: fewer propagations than restart-evaluations (the
-    # final costs are known from the searches' last evaluations)
-    assert bat.propagations == len(sizes) < seq.evaluations
-    assert f"{bat.propagations} batched propagations" in str(bat)
-    # The batch's values and gradients differ from the single ones by rounding (1e-12, see the
-    # test above), which L-BFGS amplifies over its iterations; a shared line search, by
-    # contrast, ends the restarts at costs that differ in the second digit.
-    assert bat.restart_costs == pytest.approx(seq.restart_costs, rel=1e-6, abs=0)
-    assert bat.best_restart == seq.best_restart and bat.messages == seq.messages == []
-    assert runs[1].controller.batch_size is None
-    for (name, p_bat), p_seq in zip(
-        runs[1].controller.named_parameters(), runs[0].controller.parameters(), strict=True
-    ):
-        torch.testing.assert_close(p_bat, p_seq, rtol=1e-5, atol=1e-7, msg=name)
-
-
-def test_a_failing_restart_of_a_batch_fails_alone():
-    """The objective cannot be evaluated beyond the weight -1.5 (on the way to the deadbeat gain
-    -2): a batch holding such a restart is evaluated restart by restart, and each restart backs
-    off exactly as it does in the sequential search."""
-    from safe_pilco import NumericalError
-
-    results = []
-    for batched in (False, True):
-        pilco = _toy_linear_system()
-
-        def objective(pilco=pilco):
-            if bool((pilco.controller.weight < -1.5).any()):
-                raise NumericalError("test: weight below -1.5")
-            return pilco.expected_cost()
-
-        results.append(
-            pilco.optimize_policy(
-                maxiter=15, restarts=3, seed=1, objective=objective, batched=batched
-            )
-        )
-        assert float(pilco.controller.weight.detach()) >= -1.5
-    seq, bat = results
-    assert len(seq.messages) >= 2 and bat.messages == seq.messages
-    assert "the objective became NaN/inf (rolled back" in seq.messages[0]
-    assert bat.evaluations == seq.evaluations
-    assert bat.restart_costs == pytest.approx(seq.restart_costs, rel=1e-6, abs=0)
 
 
 def test_batched_api_errors():
     ctrl = LinearController(2, 1)
-    with pytest.raises(ValueError, match="restarts"):
+    with pytest.raises(ValueError, match="count: expected an integer >= 1"):
         ctrl.batched(0)
-    with pytest.raises(ValueError, match="not a batch"):
-        ctrl.select(0)
     batch = ctrl.batched(2)
     with pytest.raises(ValueError, match="already a batch"):
         batch.batched(2)
     with pytest.raises(ValueError, match=r"x: a batch of 2 controllers"):
         batch(torch.zeros(3, 2, dtype=DT))
+
+
+# ----------------------------------------------------------------------- policy restarts
+def test_restarts_start_from_the_current_parameters_then_from_randomize(monkeypatch):
+    """Restart 0 starts from the controller's parameters, restart r > 0 from the r-th draw of
+    ``randomize`` from ``seed``; each restart is one L-BFGS run (``minimize_lbfgs``)."""
+    import safe_pilco.pilco as pilco_module
+
+    pilco = _toy_linear_system()
+    expected = [pilco.controller.weight.detach().clone()]
+    draws = copy.deepcopy(pilco.controller)
+    gen = torch.Generator().manual_seed(4)
+    for _ in range(2):
+        draws.randomize(gen)
+        expected.append(draws.weight.detach().clone())
+    starts, runs = [], []
+    real = pilco_module.minimize_lbfgs
+
+    def spy(start, evaluate, **options):
+        starts.append([t.clone() for t in start])
+        runs.append(real(start, evaluate, **options))
+        return runs[-1]
+
+    monkeypatch.setattr(pilco_module, "minimize_lbfgs", spy)
+    result = pilco.optimize_policy(maxiter=3, restarts=3, seed=4)
+    names = [name for name, _ in pilco.controller.named_parameters()]
+    for start, weight in zip(starts, expected, strict=True):
+        assert torch.equal(start[names.index("weight")], weight)
+    assert result.evaluations == sum(run.evaluations for run in runs)
+    assert result.restart_costs == [run.value for run in runs]
+
+
+def test_a_restart_that_cannot_be_evaluated_backs_off_and_the_others_run():
+    """The objective cannot be evaluated beyond the weight -1.5 (on the way to the deadbeat gain
+    -2): each restart that gets there backs off, is reported, and keeps a finite policy."""
+    from safe_pilco import NumericalError
+
+    pilco = _toy_linear_system()
+
+    def objective():
+        if bool((pilco.controller.weight < -1.5).any()):
+            raise NumericalError("test: weight below -1.5")
+        return pilco.expected_cost()
+
+    result = pilco.optimize_policy(maxiter=15, restarts=3, seed=1, objective=objective)
+    assert float(pilco.controller.weight.detach()) >= -1.5
+    assert len(result.messages) >= 2
+    assert "the objective became NaN/inf (rolled back" in result.messages[0]
+    assert all(math.isfinite(c) for c in result.restart_costs)
+    assert result.expected_cost == min(result.restart_costs)
+    assert "evaluations" in str(result) and "batched" not in str(result)
 
 
 def test_float32_opt_in_matches_float64(make_mgpr):

@@ -223,5 +223,4 @@ def build_safe_pilco(
         decrease=safety["decrease"],
         relax_below=safety["relax_below"],
         max_attempts=safety["max_attempts"],
-        batched=config["policy"]["batched"],
     )

@@ -55,8 +55,7 @@ DEFAULTS: dict[str, Any] = {
         "inducing": 300,
         "sparse_above": 1000,
     },
-    # batched: optimise the restarts together in one batched propagation (PILCO.optimize_policy)
-    "policy": {"maxiter": 50, "restarts": 1, "initial_restarts": 2, "batched": False},
+    "policy": {"maxiter": 50, "restarts": 1, "initial_restarts": 2},
     "success": {"type": "terminated", "steps": 10, "threshold": 0.2},
     # Safe-PILCO: constraints (g(x) <= 0 safe, raw state units) and the accept/reject rule.
     # Each constraint is a table: {type = "box", low = [...], high = [...], dims = [...],
@@ -406,8 +405,7 @@ INT_BOUNDS: dict[str, tuple[int, int, str]] = {
     "model.sparse_above": (0, MAX_EXACT_DATA, ""),
     # optimiser iterations (work only); pilco-matlab's policy search uses 150-300 line searches
     "policy.maxiter": (1, 100_000, ""),
-    # restarts of the policy search; with policy.batched they are propagated together, so
-    # memory grows with them; PILCO uses 1-3
+    # restarts of the policy search (one after the other: work grows with them); PILCO uses 1-3
     "policy.restarts": (1, 100, ""),
     "policy.initial_restarts": (1, 100, ""),
     # each attempt is a policy search; the default is 5
@@ -445,8 +443,25 @@ def _merge(base: dict[str, Any], update: dict[str, Any], prefix: str = "") -> di
 
 def complete_config(table: dict[str, Any]) -> dict[str, Any]:
     """A configuration table (from TOML) completed with :data:`DEFAULTS`; unknown keys are a
-    :class:`ConfigError` naming them. Not validated (see :func:`validate`)."""
-    return _merge(DEFAULTS, table)
+    :class:`ConfigError` naming them. Not validated (see :func:`validate`).
+
+    ``policy.batched``, a key of earlier versions that run directories' ``config.toml`` may
+    hold, is dropped when ``false`` (what every run now does) and refused otherwise.
+    """
+    return _merge(DEFAULTS, _without_removed_keys(table))
+
+
+def _without_removed_keys(table: dict[str, Any]) -> dict[str, Any]:
+    """``table`` without ``policy.batched = false``; :class:`ConfigError` for any other value."""
+    policy = table.get("policy")
+    if not isinstance(policy, dict) or "batched" not in policy:
+        return table
+    if policy["batched"] is not False:
+        raise ConfigError(
+            "policy.batched: batched restarts were removed (sequential restarts give the same "
+            "policies); delete the key"
+        )
+    return {**table, "policy": {k: v for k, v in policy.items() if k != "batched"}}
 
 
 def _parse_value(text: str) -> Any:
@@ -541,7 +556,7 @@ def load_experiment(name_or_path: str, overrides: list[str] | None = None) -> di
     if name_or_path in BUILTIN:
         config = _merge(DEFAULTS, BUILTIN[name_or_path])
     elif _looks_like_path(name_or_path):
-        config = _merge(DEFAULTS, read_toml(name_or_path))
+        config = complete_config(read_toml(name_or_path))
     else:
         raise ConfigError(
             f"experiment {name_or_path!r}: not a built-in experiment "
@@ -731,8 +746,6 @@ def validate(config: dict[str, Any]) -> None:
         "model.type",
         f"expected 'auto', 'exact' or 'sparse', got {model['type']!r}",
     )
-    pol = config["policy"]
-    _check(isinstance(pol["batched"], bool), "policy.batched", "expected true or false")
     safety = config["safety"]
     _check(isinstance(safety["enabled"], bool), "safety.enabled", "expected true or false")
     _check(

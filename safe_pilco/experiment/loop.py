@@ -547,7 +547,6 @@ class LearningLoop:
                 maxiter=spec["maxiter"],
                 restarts=restarts,
                 seed=self._seed(index, 4),
-                batched=spec["batched"],
             )
             searched = f"{search.evaluations} evaluations"
             return None, searched + "".join(f"; {m}" for m in search.messages)  # rollbacks

@@ -20,8 +20,8 @@ from .._validation import (
 )
 from ..errors import NumericalError
 from ..linalg import jittered_cholesky
-from ..lockstep import Evaluation, lockstep_lbfgs
 from ..moments.se import SETerms, se_ard_kernel, se_moment_match
+from ..optim import Evaluation, minimize_lbfgs
 from .evidence import se_log_evidence
 
 logger = logging.getLogger(__name__)
@@ -448,17 +448,15 @@ class MGPR(nn.Module):
             obj = -self._log_evidence(*params)
             return obj + self._curb(*params[:3], log_x_std) if curb else obj
 
-        def evaluate(
-            indices: list[int], points: list[list[Tensor]], with_grad: bool
-        ) -> list[Evaluation]:
-            params = [t.detach().clone().requires_grad_(with_grad) for t in points[0]]
+        def evaluate(point: list[Tensor], with_grad: bool) -> Evaluation:
+            params = [t.detach().clone().requires_grad_(with_grad) for t in point]
             try:
                 total = penalised(params).sum()
             except NumericalError:
-                return [None]  # e.g. a trial point whose kernel matrix is not PD
+                return None  # e.g. a trial point whose kernel matrix is not PD
             if not (with_grad and bool(torch.isfinite(total))):
-                return [(total.detach(), None)]
-            return [(total.detach(), list(torch.autograd.grad(total, params)))]
+                return total.detach(), None
+            return total.detach(), list(torch.autograd.grad(total, params))
 
         options = {**_FIT_LBFGS, "max_iter": maxiter}
         for r in range(restarts):
@@ -471,7 +469,7 @@ class MGPR(nn.Module):
                 ] + self._restart_extra_parameters(gen)
             point = [t.detach().clone() for t in init]
             try:
-                (run,) = lockstep_lbfgs([init], evaluate, **options).runs
+                run = minimize_lbfgs(init, evaluate, **options)
                 point = run.point
                 if run.rolled_back:
                     messages.append(f"restart {r}: rolled back to the last finite point")

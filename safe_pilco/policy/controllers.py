@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import abc
 import copy
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 
 import torch
 from torch import Tensor, nn
@@ -62,21 +62,23 @@ class Controller(nn.Module, abc.ABC):
             check_positive(e, "max_action")
             self.register_buffer("max_action", e.to(torch.float64))
 
-    #: ``R`` for a batch of ``R`` controllers (independent restarts, see :meth:`batched`), else
-    #: ``None``. A batched controller's parameters carry a leading ``(R,)`` dimension and its
-    #: inputs a leading ``R`` dimension: ``x: (R, ..., D)``.
+    #: ``R`` for a batch of ``R`` controllers (see :meth:`batched`), else ``None``. A batched
+    #: controller's parameters carry a leading ``(R,)`` dimension and its inputs a leading ``R``
+    #: dimension: ``x: (R, ..., D)``.
     batch_size: int | None = None
 
-    def batched(self, restarts: int, generator: torch.Generator | None = None) -> Controller:
-        """A batch of ``restarts`` independent copies: the first with this controller's
+    def batched(self, count: int, generator: torch.Generator | None = None) -> Controller:
+        """A batch of ``count`` independent copies, propagated together (the fused kernel's
+        leading controller dimension, which its tests and ``benchmarks/ab_builds.py`` exercise;
+        the policy search optimises one controller): the first with this controller's
         parameters, the others drawn by :meth:`randomize` (in order, from ``generator``)."""
         if self.batch_size is not None:
             raise ValueError("batched: the controller is already a batch")
-        if int(restarts) != restarts or restarts < 1:
-            raise ValueError(f"restarts: expected an integer >= 1, got {restarts}")
+        if int(count) != count or count < 1:
+            raise ValueError(f"count: expected an integer >= 1, got {count}")
         draws = [self.state_dict()]
         scratch = copy.deepcopy(self)
-        for _ in range(1, restarts):
+        for _ in range(1, count):
             scratch.randomize(generator)
             draws.append(copy.deepcopy(scratch.state_dict()))
         out = copy.deepcopy(self)
@@ -84,34 +86,7 @@ class Controller(nn.Module, abc.ABC):
         for name in names:
             stacked = torch.stack([d[name].detach() for d in draws])
             setattr(out, name, nn.Parameter(stacked))
-        out.batch_size = int(restarts)
-        return out
-
-    def select(self, index: int) -> dict[str, Tensor]:
-        """The state dict of restart ``index`` of a batched controller (unbatched shapes)."""
-        if self.batch_size is None:
-            raise ValueError("select: the controller is not a batch (see batched())")
-        names = {name for name, _ in self.named_parameters()}
-        return {
-            k: (v[index] if k in names else v).detach().clone()
-            for k, v in self.state_dict().items()
-        }
-
-    def subset(self, indices: Sequence[int]) -> Controller:
-        """A batch of the restarts ``indices`` of a batched controller (copies of their
-        parameters, in that order)."""
-        if self.batch_size is None:
-            raise ValueError("subset: the controller is not a batch (see batched())")
-        rows = [int(i) for i in indices]
-        if not rows or any(not 0 <= i < self.batch_size for i in rows):
-            raise ValueError(
-                f"indices: expected a non-empty list of restarts in [0, {self.batch_size}), "
-                f"got {rows}"
-            )
-        out = copy.deepcopy(self)
-        for name, param in self.named_parameters():
-            setattr(out, name, nn.Parameter(param.detach()[rows].clone(), param.requires_grad))
-        out.batch_size = len(rows)
+        out.batch_size = int(count)
         return out
 
     def _aligned(self, param: Tensor, x: Tensor, core_dims: int) -> Tensor:

@@ -86,8 +86,6 @@ class SafePILCO:
         max_attempts: optimisations per call before giving up.
         backup: parameters (a ``state_dict``) of a controller that may be run when no candidate
             has ever been accepted.
-        batched: optimise the restarts of the first attempt as one batch
-            (``PILCO.optimize_policy(batched=True)``).
 
     Example:
         >>> from safe_pilco import MGPR, PILCO, LinearController, SaturatingCost
@@ -121,9 +119,7 @@ class SafePILCO:
         relax_below: float = 0.25,
         max_attempts: int = 5,
         backup: dict[str, Tensor] | None = None,
-        batched: bool = False,
     ) -> None:
-        self.batched = bool(batched)
         if not (0.0 < threshold < 1.0):
             raise ValueError(f"threshold: expected 0 < ε < 1, got {threshold}")
         if not (penalty > 0.0 and math.isfinite(penalty)):
@@ -145,8 +141,8 @@ class SafePILCO:
 
     def objective(self, penalty: float | None = None, *, reduce: bool = True) -> Tensor:
         """``J + λ · risk`` from one propagation, averaged over the initial distributions
-        (``reduce=False``: one value per initial distribution, and per restart of a batched
-        controller). ``penalty``: ``λ`` (default: the current :attr:`penalty`)."""
+        (``reduce=False``: one value per initial distribution). ``penalty``: ``λ`` (default: the
+        current :attr:`penalty`)."""
         lam = self.penalty if penalty is None else penalty
         means, covs = self.pilco.propagate()
         risk = self.risk_estimator.trajectory_risk(means, covs).penalty
@@ -178,7 +174,6 @@ class SafePILCO:
                     restarts if attempt == 1 else 1,
                     seed=None if seed is None else seed + attempt,
                     objective=lambda lam=lam: self.objective(lam, reduce=False),
-                    batched=self.batched,
                 )
                 risk, per_k, cost = self.evaluate()
             except NumericalError as exc:

@@ -24,6 +24,7 @@ from safe_pilco.experiment.config import (
     ConfigError,
     _merge,
     apply_overrides,
+    complete_config,
     list_experiments,
     load_experiment,
     read_toml,
@@ -283,6 +284,38 @@ def test_every_builtin_experiment_validates(name: str) -> None:
 def test_every_experiment_file_validates(path: Path) -> None:
     validate(_merge(DEFAULTS, read_toml(path)))
     assert _toml_files(), "no experiments/*.toml found"
+
+
+# ------------------------------------------------------- keys of earlier versions (issue 22)
+@pytest.mark.parametrize("how", ["complete_config", "a TOML file"])
+def test_policy_batched_false_of_earlier_versions_is_dropped_and_true_refused(
+    how: str, tmp_path: Path
+) -> None:
+    """Batched policy restarts were removed: ``policy.batched = false`` (what run directories
+    and written-out experiments of earlier versions hold) reads as if absent; any other value
+    is a ConfigError saying why."""
+    path = tmp_path / "old.toml"
+    text = to_toml(load_experiment("mountain-car")).replace(
+        "\ninitial_restarts = 2\n", "\ninitial_restarts = 2\nbatched = {}\n"
+    )
+
+    def read(value: str) -> dict:
+        path.write_text(text.format(value))
+        if how == "complete_config":
+            return complete_config(read_toml(path))
+        return load_experiment(str(path))
+
+    assert read("false") == load_experiment("mountain-car")
+    assert "batched" not in DEFAULTS["policy"]
+    for value in ("true", '"no"', "0"):
+        with pytest.raises(
+            ConfigError,
+            match=r"^policy\.batched: batched restarts were removed \(sequential restarts give "
+            r"the same policies\); delete the key$",
+        ):
+            read(value)
+    with pytest.raises(ConfigError, match=r"^policy\.batched: unknown configuration key"):
+        load_experiment("mountain-car", ["policy.batched=false"])
 
 
 # ------------------------------------------------- configuration input errors (issue 21, item 8)

@@ -15,9 +15,14 @@ import pytest
 
 from safe_pilco.experiment import loop as loop_module
 from safe_pilco.experiment import run_directory as runs_module
-from safe_pilco.experiment.config import load_experiment
+from safe_pilco.experiment.config import ConfigError, load_experiment
 from safe_pilco.experiment.loop import resume_experiment, run_experiment
-from safe_pilco.experiment.run_directory import CheckpointWarning, load_npz, read_metrics
+from safe_pilco.experiment.run_directory import (
+    CheckpointWarning,
+    RunDirectory,
+    load_npz,
+    read_metrics,
+)
 from safe_pilco.models import MGPR
 from safe_pilco.pilco import PILCO
 
@@ -153,6 +158,36 @@ def test_fault_at_every_stage_then_resume_equals_an_uninterrupted_run(
     assert_same_run(reference, run_dir)
 
 
+def test_a_run_directory_of_an_earlier_version_with_policy_batched_still_resumes(
+    reference: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Earlier versions wrote ``batched = false`` into ``[policy]`` of config.toml (batched
+    restarts were removed since): such a run is read without the key and continues to the run
+    it would have been; ``batched = true`` is refused with the reason."""
+    run_dir = tmp_path / "run"
+    with monkeypatch.context() as patch:
+        _fail_on_call(patch, PILCO, "optimize_policy", 2)
+        with pytest.raises(InjectedFault):
+            run_experiment(tiny_config(), run_dir, progress=lambda _m: None)
+    config_path = run_dir / "config.toml"
+    written = config_path.read_text()
+    assert written.count("\ninitial_restarts = 1\n") == 1 and "batched" not in written
+    old = written.replace("\ninitial_restarts = 1\n", "\ninitial_restarts = 1\nbatched = true\n")
+    config_path.write_text(old)
+    message = r"^policy\.batched: batched restarts were removed \(sequential restarts give the same"
+    with pytest.raises(ConfigError, match=message):
+        RunDirectory(run_dir).read_config()
+    with pytest.raises(ConfigError, match=message):
+        resume_experiment(run_dir, progress=lambda _m: None)
+    config_path.write_text(old.replace("batched = true", "batched = false"))
+    assert RunDirectory(run_dir).read_config() == tiny_config()
+    rows = run_experiment(tiny_config(), run_dir, progress=lambda _m: None)  # the same command
+    assert len(rows) == 4
+    assert "batched = false" in config_path.read_text()  # the saved configuration is kept
+    config_path.write_text(written)  # (assert_same_run compares config.toml's text too)
+    assert_same_run(reference, run_dir)
+
+
 def test_corrupted_checkpoint_falls_back_to_the_previous_one_and_the_run_is_unchanged(
     reference: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -178,7 +213,7 @@ def test_killed_between_the_checkpoint_renames_resumes_from_the_previous_generat
     script = f"""
 import os, sys
 from pathlib import Path
-from safe_pilco.experiment.config import load_experiment
+from safe_pilco.experiment.config import ConfigError, load_experiment
 from safe_pilco.experiment.loop import run_experiment
 real, count = os.replace, 0
 def replace(src, dst):
@@ -293,16 +328,6 @@ def test_auto_model_switches_to_the_sparse_gp_and_resumes_it(tmp_path: Path) -> 
     loop = load_run(tmp_path / "run")
     assert isinstance(loop.model, SparseMGPR)
     np.testing.assert_array_equal(loop.model.inducing.detach().numpy(), model["_inducing"])
-
-
-def test_batched_policy_restarts_run_in_the_loop(tmp_path: Path) -> None:
-    config = load_experiment(
-        "mountain-car", [*TINY, "iterations=1", "policy.initial_restarts=3", "policy.batched=true"]
-    )
-    rows = run_experiment(config, tmp_path / "run", progress=lambda _m: None)
-    assert rows[-1]["kind"] == "learned" and np.isfinite(rows[-1]["predicted_cost"])
-    ctrl = load_npz(tmp_path / "run" / "checkpoint" / "controller.npz")
-    assert ctrl["centres"].shape == (5, 2)  # a single (unbatched) controller is kept
 
 
 def test_nan_objective_during_the_loop_is_rolled_back_and_reported(

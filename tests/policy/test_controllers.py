@@ -287,25 +287,3 @@ def test_constructors_reject_bad_arguments():
         RBFController(2, 1, 3, initial_cov=torch.tensor([[1.0, 2.0], [2.0, 1.0]], dtype=DT))
     with pytest.raises(ValueError, match=r"initial_mean: expected shape \(\.\.\., 2\)"):
         RBFController(2, 1, 3, initial_mean=torch.zeros(3, dtype=DT))
-
-
-@pytest.mark.parametrize("family", ["linear", "rbf"])
-def test_subset_of_a_batch_holds_copies_of_those_restarts(family):
-    ctrl = (_linear if family == "linear" else _rbf)(1.5, "sin")
-    batch = ctrl.batched(4, torch.Generator().manual_seed(2))
-    sub = batch.subset([3, 1])
-    assert sub.batch_size == 2 and batch.batch_size == 4
-    for j, r in enumerate((3, 1)):
-        for name, value in batch.select(r).items():
-            torch.testing.assert_close(sub.select(j)[name], value, rtol=0, atol=0)
-    x = torch.randn(2, 5, ctrl.state_dim, generator=torch.Generator().manual_seed(3), dtype=DT)
-    with torch.no_grad():
-        torch.testing.assert_close(sub(x)[0], batch(x[[0, 0, 0, 0]])[3], rtol=0, atol=0)
-        next(sub.parameters()).add_(1.0)  # a copy: the batch is untouched
-    assert not torch.equal(next(sub.parameters())[1], next(batch.parameters())[1])
-    with pytest.raises(
-        ValueError, match=r"indices: expected a non-empty list of restarts in \[0, 4\), got \[4\]"
-    ):
-        batch.subset([4])
-    with pytest.raises(ValueError, match="subset: the controller is not a batch"):
-        ctrl.subset([0])

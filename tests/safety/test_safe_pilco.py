@@ -139,27 +139,6 @@ def test_penalty_makes_the_policy_safer() -> None:
     assert risks[1] < risks[0]
 
 
-def test_batched_restarts_reach_the_sequential_decision() -> None:
-    """With ``batched=True`` the penalised objective is evaluated for batches of restarts; each
-    restart runs its own L-BFGS, so the decision and the kept policy are the sequential ones."""
-    decisions, weights = [], []
-    for batched in (False, True):
-        pilco = small_pilco(seed=2)
-        est = RiskEstimator([HalfspaceConstraint([1.0], 0.6)])
-        safe = SafePILCO(pilco, est, 0.2, 1.0, max_attempts=3, batched=batched)
-        decisions.append(safe.optimize_policy(maxiter=8, restarts=3, seed=4))
-        weights.append(pilco.controller.weight.detach().clone())
-        assert pilco.controller.batch_size is None
-    seq, bat = decisions
-    assert (bat.accepted, bat.source, bat.attempts) == (seq.accepted, seq.source, seq.attempts)
-    # The batch's rounding (1e-13), amplified by 8 L-BFGS iterations, moves the costs by ~5e-7
-    # relative and the risk, a Gaussian tail of ~1e-5, by ~1e-4 relative. (One L-BFGS on the
-    # restarts' sum, as up to 50e9503, ended here at cost 2.96 and risk 0.095, not 2.56, 2e-5.)
-    assert bat.candidate_risks == pytest.approx(seq.candidate_risks, rel=1e-3)
-    assert bat.expected_cost == pytest.approx(seq.expected_cost, rel=1e-5)
-    torch.testing.assert_close(weights[1], weights[0], rtol=1e-4, atol=1e-8)
-
-
 def test_invalid_settings_are_named() -> None:
     pilco = small_pilco()
     est = RiskEstimator([HalfspaceConstraint([1.0], 0.0)])
