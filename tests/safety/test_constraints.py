@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from _gaussians import spd as _spd
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.stats import ncx2, norm
@@ -28,32 +29,6 @@ INF = math.inf
 ACC_EXACT = 1e-9  # closed forms and the bivariate normal CDF
 ACC_QMC = 1e-4  # box, K >= 3
 ACC_ELLIPSOID = 1e-5  # nested quadrature, K <= 4
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """The tensors here are small: intra-op threads only add overhead (and stall badly on a busy
-    machine), so this module runs single-threaded and restores the setting afterwards."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-def _spd(d: int, seed: int, scale: float = 1.0, corr: float = 0.8) -> torch.Tensor:
-    """A random correlated SPD matrix."""
-    g = torch.Generator().manual_seed(seed)
-    L = torch.randn(d, d, generator=g, dtype=F64)
-    S = L @ L.T
-    sd = S.diagonal().sqrt()
-    R = S / (sd[:, None] * sd[None, :])
-    R = corr * R + (1 - corr) * torch.eye(d, dtype=F64)
-    return (
-        scale**2
-        * R
-        * (1 + 0.5 * torch.arange(d, dtype=F64))[:, None].sqrt()
-        * (1 + 0.5 * torch.arange(d, dtype=F64))[None, :].sqrt()
-    )
 
 
 def _mc_probability(constraint, mean: torch.Tensor, cov: torch.Tensor, seed: int = 0) -> float:
