@@ -4,42 +4,27 @@
         [--stem NAME] [--format png pdf] [--dpi 150]
 
 Draws :func:`safe_pilco.plotting.long_term_prediction` of the first run given (``--episode``:
-default the last learned one): run directories, or folders of run directories. Writes
-``--out/STEM.FORMAT`` (default stem ``NAME_prediction``, NAME the first run's configuration name).
-Exit status 1, saying which file or key is missing, when the runs lack the figure's data.
+default the last learned one) into ``--out/NAME_prediction.FORMAT``, NAME that run's configuration.
+The command line, the saving and the exit status (1 when the runs lack the figure's data) are those
+of every figure script: :func:`safe_pilco.plotting.script.figure_script`.
 """
 
 from __future__ import annotations
 
+import argparse
 import sys
-from collections.abc import Sequence
+from pathlib import Path
 
-from safe_pilco.cli import add_figure_output_arguments, figure_script_parser
-from safe_pilco.plotting import FigureDataError, Run, find_runs, long_term_prediction, save_figure
-
-NAME = "prediction"
+from safe_pilco.plotting import FigureResult, long_term_prediction
+from safe_pilco.plotting.script import figure_script
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Make the figure from the command line ``argv``; returns the exit status."""
-    parser = figure_script_parser(NAME)
-    parser.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
-    add_figure_output_arguments(parser, NAME)
-    parser.add_argument("--episode", type=int, help="default: the last learned episode")
-    args = parser.parse_args(argv)
-    try:
-        runs = find_runs(args.run_dirs)
-        if not runs:
-            raise FigureDataError(f"no run directory (with config.toml) in {args.run_dirs}")
-        result = long_term_prediction(runs[0], args.episode)
-        stem = args.stem or f"{Run(runs[0]).name}_{NAME}"
-    except FigureDataError as exc:
-        print(f"{NAME}.py: {exc}", file=sys.stderr)
-        return 1
-    for path in save_figure(result.figure, args.out, stem, formats=args.formats, dpi=args.dpi):
-        print(f"wrote {path}")
-    return 0
+def draw(runs: list[Path], args: argparse.Namespace) -> FigureResult:
+    """The figure of the first run given, episode ``--episode``."""
+    return long_term_prediction(runs[0], args.episode)
 
+
+main = figure_script("prediction", draw, episode=True)
 
 if __name__ == "__main__":
     sys.exit(main())

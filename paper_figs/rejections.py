@@ -3,42 +3,28 @@
     python paper_figs/rejections.py RUN_DIR... [--out DIR]
         [--stem NAME] [--format png pdf] [--dpi 150]
 
-Draws :func:`safe_pilco.plotting.rejections` over all the runs given (one colour per seed): run
-directories, or folders of run directories. Writes ``--out/STEM.FORMAT`` (default stem
-``NAME_rejections``, NAME the first run's configuration name). Exit status 1, saying which file or
-key is missing, when the runs lack the figure's data.
+Draws :func:`safe_pilco.plotting.rejections` over all the runs given, one colour per seed (run
+directories, or folders of them) into ``--out/NAME_rejections.FORMAT``, NAME the first run's
+configuration. The command line, the saving and the exit status (1 when the runs lack the figure's
+data) are those of every figure script: :func:`safe_pilco.plotting.script.figure_script`.
 """
 
 from __future__ import annotations
 
+import argparse
 import sys
-from collections.abc import Sequence
+from pathlib import Path
 
-from safe_pilco.cli import add_figure_output_arguments, figure_script_parser
-from safe_pilco.plotting import FigureDataError, Run, find_runs, rejections, save_figure
-
-NAME = "rejections"
+from safe_pilco.plotting import FigureResult, rejections
+from safe_pilco.plotting.script import figure_script
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Make the figure from the command line ``argv``; returns the exit status."""
-    parser = figure_script_parser(NAME)
-    parser.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
-    add_figure_output_arguments(parser, NAME)
-    args = parser.parse_args(argv)
-    try:
-        runs = find_runs(args.run_dirs)
-        if not runs:
-            raise FigureDataError(f"no run directory (with config.toml) in {args.run_dirs}")
-        result = rejections(runs)
-        stem = args.stem or f"{Run(runs[0]).name}_{NAME}"
-    except FigureDataError as exc:
-        print(f"{NAME}.py: {exc}", file=sys.stderr)
-        return 1
-    for path in save_figure(result.figure, args.out, stem, formats=args.formats, dpi=args.dpi):
-        print(f"wrote {path}")
-    return 0
+def draw(runs: list[Path], args: argparse.Namespace) -> FigureResult:
+    """The figure over every run given, one colour per seed."""
+    return rejections(runs)
 
+
+main = figure_script("rejections", draw)
 
 if __name__ == "__main__":
     sys.exit(main())

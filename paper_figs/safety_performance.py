@@ -4,42 +4,29 @@
         [--stem NAME] [--format png pdf] [--dpi 150]
 
 Draws :func:`safe_pilco.plotting.safety_performance` of the Safe-PILCO runs (``--safe``) against
-the PILCO runs (``--unsafe``): run directories, or folders of run directories. Writes
-``--out/STEM.FORMAT`` (default stem ``SAFE_vs_UNSAFE_safety_performance``, from the first runs'
-configuration names). Exit status 1, saying what is missing, when the runs lack the figure's data.
+the PILCO runs (``--unsafe``), run directories or folders of them, into
+``--out/SAFE_vs_UNSAFE_safety_performance.FORMAT`` (the first runs' configuration names). The
+command line, the saving and the exit status (1 when the runs lack the figure's data) are those of
+every figure script: :func:`safe_pilco.plotting.script.figure_script`.
 """
 
 from __future__ import annotations
 
+import argparse
 import sys
-from collections.abc import Sequence
+from pathlib import Path
 
-from safe_pilco.cli import add_figure_output_arguments, figure_script_parser
-from safe_pilco.plotting import FigureDataError, Run, find_runs, safety_performance, save_figure
-
-NAME = "safety_performance"
+from safe_pilco.plotting import FigureResult, safety_performance
+from safe_pilco.plotting.script import figure_script
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Make the figure from the command line ``argv``; returns the exit status."""
-    parser = figure_script_parser(NAME)
-    parser.add_argument("--safe", nargs="+", required=True, help="Safe-PILCO run directories")
-    parser.add_argument("--unsafe", nargs="+", required=True, help="PILCO run directories")
-    add_figure_output_arguments(parser, NAME)
-    args = parser.parse_args(argv)
-    try:
-        safe, unsafe = find_runs(args.safe), find_runs(args.unsafe)
-        if not safe or not unsafe:
-            raise FigureDataError(f"no run directory in {args.safe if not safe else args.unsafe}")
-        result = safety_performance(safe, unsafe)
-        stem = args.stem or f"{Run(safe[0]).name}_vs_{Run(unsafe[0]).name}_{NAME}"
-    except FigureDataError as exc:
-        print(f"{NAME}.py: {exc}", file=sys.stderr)
-        return 1
-    for path in save_figure(result.figure, args.out, stem, formats=args.formats, dpi=args.dpi):
-        print(f"wrote {path}")
-    return 0
+def draw(runs: dict[str, list[Path]], args: argparse.Namespace) -> FigureResult:
+    """The figure of every Safe-PILCO run given against every PILCO run given."""
+    return safety_performance(runs["safe"], runs["unsafe"])
 
+
+GROUPS = {"safe": "Safe-PILCO run directories", "unsafe": "PILCO run directories"}
+main = figure_script("safety_performance", draw, groups=GROUPS)
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -26,6 +26,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 from matplotlib.figure import Figure
 
+from safe_pilco.plotting import save_figure
+
 PANELS = [
     ("violations", "violating steps (learned episodes)"),
     ("final_return", "return of the last learned episode"),
@@ -98,12 +100,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     source = Path(args.sweep)
     out = Path(args.out) if args.out else (source if source.is_dir() else source.parent)
-    out.mkdir(parents=True, exist_ok=True)
     fig, _ = plot_summary(source)
-    for fmt in args.format:
-        path = out / f"sweep_summary.{fmt}"
-        fig.savefig(path, dpi=args.dpi)
-        print(f"saved {path}")
+    for path in save_figure(fig, out, "sweep_summary", formats=args.format, dpi=args.dpi):
+        print(f"wrote {path}")
     plt.close(fig)
     return 0
 

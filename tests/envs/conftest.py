@@ -6,9 +6,9 @@ setuptools records as an (empty) namespace package -- load ``envs/__init__.py`` 
 so that its relative imports and the ``safe_pilco_envs.<module>:<Class>`` gymnasium entry points
 resolve and the environments get registered.
 
-Fixtures shared by the environment tests: ``strict_check_env`` (gymnasium's ``check_env``, failing
-on any warning except the documented recommendations), ``assert_seeding_reproducible`` and
-``assert_render_ok``.
+Fixtures of the checks every environment must pass (test_env_contract.py runs them over its table
+of environments): ``strict_check_env`` (gymnasium's ``check_env``, failing on any warning except
+the documented recommendations), ``assert_seeding_reproducible`` and ``assert_render_ok``.
 """
 
 from __future__ import annotations

@@ -10,23 +10,6 @@ from safe_pilco_envs import LinearCarsEnv
 ENV_ID = "SafePilco/LinearCars-v0"
 
 
-def test_check_env_raw(strict_check_env) -> None:
-    strict_check_env(LinearCarsEnv())
-
-
-def test_check_env_registered(strict_check_env) -> None:
-    strict_check_env(gym.make(ENV_ID).unwrapped)
-    strict_check_env(gym.make(ENV_ID))
-
-
-def test_seeding(assert_seeding_reproducible) -> None:
-    assert_seeding_reproducible(gym.make(ENV_ID))
-
-
-def test_render(assert_render_ok) -> None:
-    assert_render_ok(gym.make(ENV_ID, render_mode="rgb_array"))
-
-
 def test_matrices() -> None:
     env = LinearCarsEnv()
     dt, b, m = 0.5, 0.001, 1.0

@@ -2,38 +2,10 @@
 
 from __future__ import annotations
 
-import gymnasium as gym
 import numpy as np
 import pytest
 from safe_pilco_envs import ObstacleNavigationEnv
 from safe_pilco_envs._common import rk4_zoh
-
-ENV_ID = "SafePilco/ObstacleNavigation-v0"
-
-
-def test_check_env_raw(strict_check_env) -> None:
-    strict_check_env(ObstacleNavigationEnv())
-
-
-def test_check_env_registered(strict_check_env) -> None:
-    strict_check_env(gym.make(ENV_ID).unwrapped)
-    strict_check_env(gym.make(ENV_ID))
-
-
-def test_seeding(assert_seeding_reproducible) -> None:
-    assert_seeding_reproducible(gym.make(ENV_ID))
-
-
-def test_render(assert_render_ok) -> None:
-    assert_render_ok(gym.make(ENV_ID, render_mode="rgb_array"))
-
-
-def test_defaults() -> None:
-    env = gym.make(ENV_ID).unwrapped
-    np.testing.assert_array_equal(env.obstacles, [[2.0, 2.0, 0.8]])
-    np.testing.assert_array_equal(env.goal, [4.0, 4.0])
-    np.testing.assert_array_equal(env.action_space.high, [1.0, 1.0])
-    assert env.dt == 0.2
 
 
 def test_double_integrator_matrices_closed_form() -> None:
@@ -90,13 +62,6 @@ def test_constraint_values_several_obstacles_and_goal_distance() -> None:
     _, info = env.reset(options={"state": [1.2, 0.1, 0.0, 0.0]})
     assert info["violation"] is True
     assert info["constraint_values"][0] == pytest.approx(0.5 - np.hypot(0.2, 0.1))
-
-
-def test_per_axis_clipping() -> None:
-    env = ObstacleNavigationEnv(max_accel=1.0)
-    env.reset(seed=0)
-    *_, info = env.step(np.array([3.0, -0.5]))
-    np.testing.assert_array_equal(info["applied_action"], [1.0, -0.5])
 
 
 def test_start_distribution() -> None:

@@ -13,14 +13,6 @@ pytest.importorskip("mujoco", reason="the swimmer needs the optional extra [mujo
 ENV_ID = "SafePilco/SafeSwimmer-v0"
 
 
-def test_check_env(strict_check_env) -> None:
-    strict_check_env(gym.make(ENV_ID), skip_render_check=True)
-
-
-def test_seeding(assert_seeding_reproducible) -> None:
-    assert_seeding_reproducible(gym.make(ENV_ID))
-
-
 def test_observation_is_gymnasiums_state_with_the_forward_position() -> None:
     env = gym.make(ENV_ID)
     obs, info = env.reset(seed=3)
@@ -44,13 +36,6 @@ def test_joint_limit_constraint_values_and_violation() -> None:
         obs, _r, _te, _tr, info = env.step(np.ones(2))
     np.testing.assert_allclose(info["constraint_values"], np.abs(obs[2:4]) - math.radians(60.0))
     assert np.all(np.abs(obs[2:4]) > math.radians(60.0)) and info["violation"]
-
-
-def test_actions_are_clipped_and_reported() -> None:
-    env = gym.make(ENV_ID)
-    env.reset(seed=0)
-    *_, info = env.step(np.array([3.0, -2.0]))
-    np.testing.assert_array_equal(info["applied_action"], [1.0, -1.0])
 
 
 @pytest.mark.parametrize(

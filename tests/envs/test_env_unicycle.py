@@ -5,35 +5,10 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
+from _env_states import random_unicycle_state
 from safe_pilco_envs import UnicycleEnv
 
 ENV_ID = "SafePilco/Unicycle-v0"
-
-
-def test_check_env_raw(strict_check_env) -> None:
-    strict_check_env(UnicycleEnv())
-
-
-def test_check_env_registered(strict_check_env) -> None:
-    strict_check_env(gym.make(ENV_ID).unwrapped)
-    strict_check_env(gym.make(ENV_ID))
-
-
-def test_seeding(assert_seeding_reproducible) -> None:
-    assert_seeding_reproducible(gym.make(ENV_ID))
-
-
-def test_render(assert_render_ok) -> None:
-    assert_render_ok(gym.make(ENV_ID, render_mode="rgb_array"))
-
-
-def test_spaces_and_parameters() -> None:
-    env = gym.make(ENV_ID).unwrapped
-    np.testing.assert_array_equal(env.action_space.high, [10.0, 50.0])
-    assert env.observation_space.shape == (12,) and env.observation_space.dtype == np.float64
-    assert env.dt == 0.15
-    assert (env.wheel_mass, env.frame_mass, env.turntable_mass) == (1.0, 23.5, 10.0)
-    assert (env.wheel_radius, env.frame_com_height, env.turntable_height) == (0.225, 0.54, 0.81)
 
 
 # ---- an independent reference model --------------------------------------------------------
@@ -160,22 +135,13 @@ def _to_reference(z: np.ndarray, rw: float) -> tuple[np.ndarray, np.ndarray]:
     return q, qd
 
 
-def _random_state(rng: np.random.Generator) -> np.ndarray:
-    z = np.zeros(12)
-    z[:5] = rng.normal(size=5) * [1.0, 1.0, 3.0, 1.0, 5.0]
-    z[5:7] = rng.normal(size=2)
-    z[7], z[10] = rng.uniform(-1.0, 1.0, size=2)
-    z[8], z[9], z[11] = rng.uniform(-np.pi, np.pi, size=3)
-    return z
-
-
 def test_rolling_constraint_means_no_slip_at_the_contact() -> None:
     # the wheel's material point at the contact has zero velocity: v_centre + w x (P - C) = 0
     env = UnicycleEnv()
     ref = _Reference(env)
     rng = np.random.default_rng(4)
     for _ in range(5):
-        q, qd = _to_reference(_random_state(rng), env.wheel_radius)
+        q, qd = _to_reference(random_unicycle_state(rng), env.wheel_radius)
         bodies, contact, centre = ref.kinematics(q, qd)
         _, _, r_w, rd_w, _, v_w = bodies[0]
         omega = _vee(rd_w @ r_w.T)
@@ -187,7 +153,7 @@ def test_dynamics_match_the_constrained_lagrangian_reference() -> None:
     ref = _Reference(env)
     rng = np.random.default_rng(5)
     for _ in range(4):
-        z = _random_state(rng)
+        z = random_unicycle_state(rng)
         torques = rng.uniform(-1.0, 1.0, size=2) * [10.0, 50.0]
         dz = env.dynamics(z, torques)
         q, qd = _to_reference(z, env.wheel_radius)
@@ -240,41 +206,6 @@ def test_turntable_torque_yaws_the_upright_unicycle() -> None:
     assert dz[1] == pytest.approx(-torque / yaw_inertia)
     assert dz[4] == pytest.approx(torque / env.turntable_inertia[0] + torque / yaw_inertia)
     np.testing.assert_allclose(dz[[0, 2, 3]], 0.0, atol=1e-12)
-
-
-def test_power_balance() -> None:
-    env = UnicycleEnv()
-    rng = np.random.default_rng(6)
-    h = 1e-6
-    for _ in range(10):
-        z = _random_state(rng)
-        v_t, u_w = rng.uniform(-1.0, 1.0, size=2) * [10.0, 50.0]
-        f = env.dynamics(z, [v_t, u_w])
-        dedt = (env.energy(z + h * f) - env.energy(z - h * f)) / (2 * h)
-        assert dedt == pytest.approx(u_w * (z[2] - z[3]) + v_t * z[4], rel=1e-6, abs=1e-5)
-
-
-def test_energy_conservation_without_input() -> None:
-    # Upright, the uncontrolled unicycle falls within ~1 s, so this test uses a configuration in
-    # which the equations are stable: the frame hangs below the axle (psif ~ pi; fall detection
-    # off). For 3 s it rolls, turns, rocks in roll (up to ~0.9 rad) and spins the turntable, with
-    # rates up to ~18 rad/s, exercising every coupling. RK4 with h = 0.01 s: the drift must stay
-    # below 1e-3 J (kinetic energy ~50 J) and drop ~16-fold when the step is halved, i.e. it is
-    # fourth-order integration error, not a non-conservative model.
-    z0 = np.array([0.5, 0.8, 4.0, -1.0, 8.0, 0, 0, 0.3, 0.3, 0, np.pi - 0.6, 0])
-
-    def drift(env: UnicycleEnv) -> float:
-        z, e0, worst = z0.copy(), env.energy(z0), 0.0
-        for _ in range(20):
-            z = env.transition(z, np.zeros(2))
-            worst = max(worst, abs(env.energy(z) - e0))
-        assert abs(z[7]) > 0.05 and abs(z[4]) > 1.0  # it really moved in roll and spin
-        return worst
-
-    fine = drift(UnicycleEnv(fall_angle=np.inf))
-    coarse = drift(UnicycleEnv(fall_angle=np.inf, n_substeps=8))
-    assert fine < 1e-3
-    assert coarse / fine > 10.0
 
 
 # ---- falling -------------------------------------------------------------------------------

@@ -12,32 +12,10 @@ PD_ID = "SafePilco/PendulumFixedStart-v0"
 
 
 @pytest.mark.parametrize("env_id", [MC_ID, PD_ID])
-def test_check_env_registered(strict_check_env, env_id: str) -> None:
-    strict_check_env(gym.make(env_id))  # includes the numpy rgb_array render check
-    strict_check_env(gym.make(env_id, init_std=(0.1, 0.01)))
-
-
-@pytest.mark.parametrize("env_id", [MC_ID, PD_ID])
-def test_check_env_unwrapped_is_gymnasiums_env(strict_check_env, env_id: str) -> None:
+def test_unwrapped_is_gymnasiums_env(env_id: str) -> None:
+    # (test_env_contract.py checks it with check_env)
     env = gym.make(env_id)
     assert type(env.unwrapped).__module__.startswith("gymnasium.envs.classic_control")
-    # gymnasium's own renderer needs pygame, which this project does not depend on
-    strict_check_env(env.unwrapped, skip_render_check=True)
-
-
-def test_check_env_trig_observation(strict_check_env) -> None:
-    strict_check_env(gym.make(PD_ID, observation="trig"))
-
-
-@pytest.mark.parametrize("env_id", [MC_ID, PD_ID])
-def test_seeding(assert_seeding_reproducible, env_id: str) -> None:
-    # with noise on the initial state so that different seeds give different starts
-    assert_seeding_reproducible(gym.make(env_id, init_std=(0.05, 0.01)))
-
-
-@pytest.mark.parametrize("env_id", [MC_ID, PD_ID])
-def test_render_without_pygame(assert_render_ok, env_id: str) -> None:
-    assert_render_ok(gym.make(env_id, render_mode="rgb_array"))
 
 
 @pytest.mark.parametrize("env_id", [MC_ID, PD_ID])
