@@ -50,9 +50,9 @@ def _run(args: argparse.Namespace) -> int:
     if args.seed is not None:
         overrides.append(f"seed={args.seed}")
     config = load_experiment(args.experiment, overrides)
-    out = Path(args.out) if args.out else Path("runs") / f"{config['name']}-seed{config['seed']}"
+    out = Path(args.out) if args.out else Path("runs") / f"{config.name}-seed{config.seed}"
     if not args.out and not out.resolve().is_relative_to(Path("runs").resolve()):
-        raise ConfigError(f"name: {config['name']!r} would put the run directory outside runs/")
+        raise ConfigError(f"name: {config.name!r} would put the run directory outside runs/")
     args.resumable = out
     rows = run_experiment(config, out)
     _summary(rows, out)
@@ -69,13 +69,11 @@ def _resume(args: argparse.Namespace) -> int:
 
 
 def _list(_args: argparse.Namespace) -> int:
-    from .experiment.config import BUILTIN, list_experiments
+    from .experiment.config import list_experiments, load_experiment
 
     for name in list_experiments():
-        cfg = BUILTIN[name]
-        print(
-            f"{name:24s} {cfg['env']}  (T = {cfg.get('horizon', 40)}, {cfg.get('iterations', 5)} iterations)"
-        )
+        cfg = load_experiment(name)
+        print(f"{name:24s} {cfg.env}  (T = {cfg.horizon}, {cfg.iterations} iterations)")
     return 0
 
 

@@ -10,7 +10,6 @@ environment) raise :class:`~safe_pilco.experiment.config.ConfigError` naming the
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -26,49 +25,49 @@ from ..safety.constraints import BoxConstraint, Constraint, EllipsoidObstacle, H
 from ..safety.risk import RiskEstimator
 from ..safety.safe_pilco import SafePILCO
 from ..transforms import StateNormalizer
-from .config import ConfigError
+from .config import ConfigError, ExperimentConfig
 from .rollout import Episode
 
 
-def make_env(config: dict[str, Any]) -> gym.Env:
+def make_env(config: ExperimentConfig) -> gym.Env:
     """The configured gymnasium environment (the project's environments are registered first)."""
     import safe_pilco_envs  # noqa: F401  (registers the SafePilco/ environments)
 
     try:
-        return gym.make(config["env"], **config["env_kwargs"])
+        return gym.make(config.env, **config.env_kwargs)
     except gym.error.Error as exc:
-        raise ConfigError(f"env: cannot make {config['env']!r}: {exc}") from exc
+        raise ConfigError(f"env: cannot make {config.env!r}: {exc}") from exc
     except TypeError as exc:
-        raise ConfigError(f"env_kwargs: rejected by {config['env']!r}: {exc}") from exc
+        raise ConfigError(f"env_kwargs: rejected by {config.env!r}: {exc}") from exc
 
 
-def build_cost(config: dict[str, Any], features: StateFeatures) -> Cost:
+def build_cost(config: ExperimentConfig, features: StateFeatures) -> Cost:
     """The configured cost on the raw state (possibly through the sin/cos features)."""
-    spec = config["cost"]
-    dim = features.feature_dim if spec["on"] == "features" else features.state_dim
-    target = torch.tensor(spec["target"], dtype=torch.float64)
-    weights = torch.tensor(spec["weights"], dtype=torch.float64)
+    spec = config.cost
+    dim = features.feature_dim if spec.on == "features" else features.state_dim
+    target = torch.tensor(spec.target, dtype=torch.float64)
+    weights = torch.tensor(spec.weights, dtype=torch.float64)
     if target.shape != (dim,):
         raise ConfigError(
-            f"cost.target: expected {dim} numbers for cost.on = {spec['on']!r}, got {len(spec['target'])}"
+            f"cost.target: expected {dim} numbers for cost.on = {spec.on!r}, got {len(spec.target)}"
         )
     if weights.shape not in ((dim,), (dim, dim)):
         raise ConfigError(
             f"cost.weights: expected {dim} numbers or a {dim}x{dim} matrix, got shape {tuple(weights.shape)}"
         )
     try:
-        base: Cost = (SaturatingCost if spec["type"] == "saturating" else QuadraticCost)(
+        base: Cost = (SaturatingCost if spec.type == "saturating" else QuadraticCost)(
             target, weights
         )
     except ValueError as exc:
         raise ConfigError(f"cost.weights: {exc}") from exc
-    return FeatureCost(base, features) if spec["on"] == "features" else base
+    return FeatureCost(base, features) if spec.on == "features" else base
 
 
-def build_constraints(config: dict[str, Any], state_dim: int) -> list[Constraint]:
+def build_constraints(config: ExperimentConfig, state_dim: int) -> list[Constraint]:
     """The configured constraints (raw state units), checked against the state dimension."""
     out: list[Constraint] = []
-    for i, spec in enumerate(config["safety"]["constraints"]):
+    for i, spec in enumerate(config.safety.constraints):
         key = f"safety.constraints[{i}]"
         try:
             kind = spec["type"]
@@ -99,17 +98,17 @@ def build_constraints(config: dict[str, Any], state_dim: int) -> list[Constraint
 
 
 def build_normalizer(
-    config: dict[str, Any], episodes: Sequence[Episode], state_dim: int
+    config: ExperimentConfig, episodes: Sequence[Episode], state_dim: int
 ) -> StateNormalizer:
     """The state normaliser: fitted to the episodes' states when ``normalize``, else identity."""
-    if not config["normalize"]:
+    if not config.normalize:
         return StateNormalizer.identity(state_dim)
     states = np.concatenate([e.states for e in episodes])
-    return StateNormalizer.from_data(states, config["angle_dims"])
+    return StateNormalizer.from_data(states, config.angle_dims)
 
 
 def build_controller(
-    config: dict[str, Any],
+    config: ExperimentConfig,
     features: StateFeatures,
     normalizer: StateNormalizer,
     initial_mean: Tensor,
@@ -120,10 +119,10 @@ def build_controller(
     """The configured controller on the policy inputs; an RBF network's centres are drawn from
     the normalised initial state distribution (``initial_mean: (D,)``, ``initial_cov: (D, D)``)."""
     F, n_pol = max_action.shape[0], len(features.policy_dims)  # type: ignore[arg-type]
-    spec = config["controller"]
+    spec = config.controller
     gen = torch.Generator().manual_seed(seed)
-    if spec["type"] == "linear":
-        return LinearController(n_pol, F, max_action, spec["squash"], generator=gen)
+    if spec.type == "linear":
+        return LinearController(n_pol, F, max_action, spec.squash, generator=gen)
     m_z, s_z = normalizer.normalize_gaussian(initial_mean, initial_cov)
     m_phi, s_phi, _ = features.moments(m_z, s_z)
     m_pol, s_pol = select(m_phi, s_phi, features.policy_dims)  # type: ignore[arg-type]
@@ -131,9 +130,9 @@ def build_controller(
     return RBFController(
         n_pol,
         F,
-        spec["num_basis"],
+        spec.num_basis,
         max_action,
-        spec["squash"],
+        spec.squash,
         initial_mean=m_pol,
         initial_cov=s_pol,
         generator=gen,
@@ -141,7 +140,7 @@ def build_controller(
 
 
 def next_model(
-    config: dict[str, Any], X: Tensor, Y: Tensor, previous: MGPR | None, seed: int
+    config: ExperimentConfig, X: Tensor, Y: Tensor, previous: MGPR | None, seed: int
 ) -> MGPR:
     """The dynamics GP for this iteration's data ``X: (n, E)``, ``Y: (n, D)``: the previous one
     with the new data, or a new one.
@@ -152,15 +151,15 @@ def next_model(
     hyperparameters exactly, and its inducing inputs, topped up with random data points (drawn
     with ``seed``) when ``M`` grows.
     """
-    spec = config["model"]
+    spec = config.model
     n = X.shape[0]
-    sparse = spec["type"] == "sparse" or (spec["type"] == "auto" and n > spec["sparse_above"])
-    wanted = min(spec["inducing"], n)
+    sparse = spec.type == "sparse" or (spec.type == "auto" and n > spec.sparse_above)
+    wanted = min(spec.inducing, n)
     if previous is not None and isinstance(previous, SparseMGPR) == sparse:
         if not sparse or previous.num_inducing >= wanted:
             previous.set_data(X, Y)
             return previous
-    floor = spec["noise_floor"]
+    floor = spec.noise_floor
     if not sparse:
         model = MGPR(X, Y, noise_floor=floor)
     else:
@@ -177,7 +176,7 @@ def next_model(
 
 
 def build_pilco(
-    config: dict[str, Any],
+    config: ExperimentConfig,
     model: MGPR,
     controller: Controller,
     raw_cost: Cost,
@@ -193,7 +192,7 @@ def build_pilco(
         model,
         controller,
         NormalizedCost(raw_cost, normalizer),
-        config["horizon"],
+        config.horizon,
         m_z,
         s_z,
         features=features,
@@ -201,26 +200,26 @@ def build_pilco(
 
 
 def build_risk_estimator(
-    config: dict[str, Any], constraints: Sequence[Constraint], normalizer: StateNormalizer
+    config: ExperimentConfig, constraints: Sequence[Constraint], normalizer: StateNormalizer
 ) -> RiskEstimator | None:
     """The risk estimator of the constraints (``None`` without constraints)."""
     if not constraints:
         return None
-    return RiskEstimator(constraints, config["safety"]["aggregation"], normalizer=normalizer)
+    return RiskEstimator(constraints, config.safety.aggregation, normalizer=normalizer)
 
 
 def build_safe_pilco(
-    config: dict[str, Any], pilco: PILCO, estimator: RiskEstimator, penalty: float
+    config: ExperimentConfig, pilco: PILCO, estimator: RiskEstimator, penalty: float
 ) -> SafePILCO:
     """Safe-PILCO's accept/reject rule (table ``safety``) around ``pilco``, at penalty λ."""
-    safety = config["safety"]
+    safety = config.safety
     return SafePILCO(
         pilco,
         estimator,
-        safety["threshold"],
+        safety.threshold,
         penalty,
-        increase=safety["increase"],
-        decrease=safety["decrease"],
-        relax_below=safety["relax_below"],
-        max_attempts=safety["max_attempts"],
+        increase=safety.increase,
+        decrease=safety.decrease,
+        relax_below=safety.relax_below,
+        max_attempts=safety.max_attempts,
     )

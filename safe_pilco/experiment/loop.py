@@ -13,7 +13,6 @@ import json
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +29,7 @@ from ..policy.controllers import Controller
 from ..policy.features import StateFeatures
 from ..safety.filter import FilteredPolicy, filter_from_config
 from ..safety.mpc import mpc_from_config
-from ..safety.risk import RiskEstimator, TrajectoryRisk
+from ..safety.risk import RiskEstimator
 from ..safety.safe_pilco import SafeDecision
 from ..transforms import StateNormalizer
 from .builders import (
@@ -44,7 +43,8 @@ from .builders import (
     make_env,
     next_model,
 )
-from .config import ConfigError, to_toml, validate
+from .config import ConfigError, ExperimentConfig, to_toml, validate
+from .prediction import predict
 from .rollout import Episode, Policy, controller_policy, random_policy, rollout, training_pairs
 from .run_directory import (
     RunDirectory,
@@ -59,42 +59,41 @@ from .run_directory import (
 Progress = Callable[[str], None]
 
 
-def _success(config: dict[str, Any], episode: Episode, step_costs: np.ndarray) -> bool:
-    spec = config["success"]
-    if spec["type"] == "terminated":
+def _success(config: ExperimentConfig, episode: Episode, step_costs: np.ndarray) -> bool:
+    spec = config.success
+    if spec.type == "terminated":
         return episode.terminated
-    if spec["type"] == "no_termination":
-        return (not episode.terminated) and episode.length == config["horizon"]
-    if episode.length < config["horizon"] or episode.length < spec["steps"]:
+    if spec.type == "no_termination":
+        return (not episode.terminated) and episode.length == config.horizon
+    if episode.length < config.horizon or episode.length < spec.steps:
         return False
-    return bool(step_costs[-spec["steps"] :].mean() <= spec["threshold"])
+    return bool(step_costs[-spec.steps :].mean() <= spec.threshold)
 
 
 class LearningLoop:
     """One run of the loop in a run directory (new, or resumed from its checkpoint)."""
 
     def __init__(
-        self, config: dict[str, Any], run_dir: Path | str, *, progress: Progress | None = None
+        self, config: ExperimentConfig, run_dir: Path | str, *, progress: Progress | None = None
     ):
-        validate(config)
-        self.config = config
+        self.config: ExperimentConfig = validate(config)
         self.run = RunDirectory(run_dir)
         self.say: Progress = progress or (lambda message: print(message, flush=True))
         self.env = make_env(config)
         obs_space, act_space = self.env.observation_space, self.env.action_space
         if not isinstance(act_space, gym.spaces.Box) or not isinstance(obs_space, gym.spaces.Box):
-            raise ConfigError(f"env: {config['env']!r} needs Box observation and action spaces")
+            raise ConfigError(f"env: {config.env!r} needs Box observation and action spaces")
         self.state_dim = int(np.prod(obs_space.shape))
         self.action_dim = int(np.prod(act_space.shape))
-        self.features = StateFeatures(self.state_dim, tuple(config["angle_dims"]))
-        init = config["initial_state"]
-        if len(init["mean"]) != self.state_dim:
+        self.features = StateFeatures(self.state_dim, tuple(config.angle_dims))
+        init = config.initial_state
+        if len(init.mean) != self.state_dim:
             raise ConfigError(
-                f"initial_state.mean: expected {self.state_dim} numbers for {config['env']!r}, got {len(init['mean'])}"
+                f"initial_state.mean: expected {self.state_dim} numbers for {config.env!r}, got {len(init.mean)}"
             )
-        self.initial_mean = torch.tensor(init["mean"], dtype=torch.float64)
-        self.initial_cov = torch.diag(torch.tensor(init["std"], dtype=torch.float64) ** 2)
-        max_action = config["controller"]["max_action"] or list(np.asarray(act_space.high, float))
+        self.initial_mean = torch.tensor(init.mean, dtype=torch.float64)
+        self.initial_cov = torch.diag(torch.tensor(init.std, dtype=torch.float64) ** 2)
+        max_action = config.controller.max_action or list(np.asarray(act_space.high, float))
         if len(max_action) != self.action_dim:
             raise ConfigError(
                 f"controller.max_action: expected {self.action_dim} numbers, got {len(max_action)}"
@@ -102,8 +101,8 @@ class LearningLoop:
         self.max_action = torch.tensor(max_action, dtype=torch.float64)
         self.raw_cost = build_cost(config, self.features)
         self.constraints = build_constraints(config, self.state_dim)
-        self.safety = config["safety"]
-        self.penalty = float(self.safety["penalty"])
+        self.safety = config.safety
+        self.penalty = float(self.safety.penalty)
         self.last_accepted: dict[str, torch.Tensor] | None = None
         self.decisions: list[dict[str, Any]] = []
         self.episodes: list[Episode] = []
@@ -115,10 +114,10 @@ class LearningLoop:
     # ------------------------------------------------------------------------------ set-up
     @property
     def total_episodes(self) -> int:
-        return self.config["random_rollouts"] + self.config["iterations"]
+        return self.config.random_rollouts + self.config.iterations
 
     def _seed(self, episode: int, salt: int) -> int:
-        return (self.config["seed"] * 1_000_003 + episode * 101 + salt) % (2**31 - 1)
+        return (self.config.seed * 1_000_003 + episode * 101 + salt) % (2**31 - 1)
 
     def _new_controller(self) -> Controller:
         assert self.normalizer is not None
@@ -261,7 +260,7 @@ class LearningLoop:
     def _restored_model(self, saved: dict[str, np.ndarray]) -> MGPR:
         """The dynamics GP of a checkpoint, on the data of the restored episodes."""
         X, Y = self._training_data()
-        floor = self.config["model"]["noise_floor"]
+        floor = self.config.model.noise_floor
         params = {k: torch.as_tensor(v) for k, v in saved.items()}
         if "lengthscales" in params:  # format 2: transformed values, converted as well as can be
             params = {
@@ -293,7 +292,7 @@ class LearningLoop:
     def _training_data(self) -> tuple[torch.Tensor, torch.Tensor]:
         assert self.normalizer is not None
         X, Y = training_pairs(self.episodes, self.normalizer, self.features)
-        limit = self.config["model"]["max_data"]
+        limit = self.config.model.max_data
         if limit and X.shape[0] > limit:
             X, Y = X[-limit:], Y[-limit:]
         return X, Y
@@ -306,7 +305,7 @@ class LearningLoop:
         alike; otherwise :class:`~safe_pilco.errors.RunDirectoryError` names the first key that
         differs, and nothing is written.
         """
-        torch.set_num_threads(self.config["threads"])
+        torch.set_num_threads(self.config.threads)
         self.run.prepare()
         self._check_saved_config()  # before the lock too: a refused run leaves no trace
         with RunLock(self.run.root):
@@ -326,10 +325,10 @@ class LearningLoop:
         if start:
             self._write_derived_files()
             self.say(f"resuming {self.run.root} after {start} of {self.total_episodes} episodes")
-        if max(start, self.config["random_rollouts"]) < self.total_episodes:
+        if max(start, self.config.random_rollouts) < self.total_episodes:
             fused.load_announced(self.say)  # before the first policy search
         for index in range(start, self.total_episodes):
-            if index < self.config["random_rollouts"]:
+            if index < self.config.random_rollouts:
                 self._random_episode(index)
             else:
                 self._learned_episode(index)
@@ -363,9 +362,9 @@ class LearningLoop:
         """A GP on the random episodes so far, only to filter the next random rollout."""
         normalizer = build_normalizer(self.config, self.episodes, self.state_dim)
         X, Y = training_pairs(self.episodes, normalizer, self.features)
-        spec = self.config["model"]
-        model = MGPR(X, Y, noise_floor=spec["noise_floor"])
-        model.fit(spec["restarts"], spec["maxiter"], seed=self._seed(index, 5))
+        spec = self.config.model
+        model = MGPR(X, Y, noise_floor=spec.noise_floor)
+        model.fit(spec.restarts, spec.maxiter, seed=self._seed(index, 5))
         return model, normalizer
 
     def _mpc_episode(self, index: int, t0: float, t1: float, extra: dict[str, Any]) -> None:
@@ -385,8 +384,8 @@ class LearningLoop:
         episode = rollout(
             self.env,
             policy,
-            self.config["horizon"],
-            subs=self.config["subs"],
+            self.config.horizon,
+            subs=self.config.subs,
             seed=self._seed(index, 2),
         )
         t3 = time.perf_counter()
@@ -412,13 +411,13 @@ class LearningLoop:
         rng = np.random.default_rng(self._seed(index, 1))
         policy = random_policy(self.env.action_space, rng)
         filtered = None
-        if self.config["filter"]["enabled"] and self.config["filter"]["explore"] and index > 0:
+        if self.config.filter.enabled and self.config.filter.explore and index > 0:
             filtered = self._filtered(policy, *self._exploration_model(index))
         episode = rollout(
             self.env,
             filtered or policy,
-            self.config["horizon"],
-            subs=self.config["subs"],
+            self.config.horizon,
+            subs=self.config.subs,
             seed=self._seed(index, 2),
         )
         seconds = time.perf_counter() - t0
@@ -445,13 +444,13 @@ class LearningLoop:
             "num_data": int(X.shape[0]),
             "log_evidence": round(float(fit.log_marginal_likelihood.sum()), 3),
         }
-        if self.config["mpc"]["enabled"]:
+        if self.config.mpc.enabled:
             return self._mpc_episode(index, t0, t1, fitted)
         pilco = self.pilco()
         estimator = build_risk_estimator(self.config, self.constraints, self.normalizer)
         decision, searched = self._search_policy(pilco, estimator, index, first)
         t2 = time.perf_counter()
-        prediction = _predict(pilco, estimator, self.normalizer)
+        prediction = predict(pilco, estimator, self.normalizer)
         extra = {
             "predicted_cost": round(prediction.cost, 6),
             "predicted_cost_std_bound": round(prediction.cost_std_bound, 6),
@@ -514,10 +513,10 @@ class LearningLoop:
 
     def _fit_model(self, X: Tensor, Y: Tensor, index: int) -> FitResult:
         """Move the dynamics GP to the data ``X: (n, E)``, ``Y: (n, D)`` and fit it."""
-        spec = self.config["model"]
+        spec = self.config.model
         self.model = next_model(self.config, X, Y, self.model, seed=self._seed(index, 5))
         return self.model.fit(
-            restarts=spec["restarts"], maxiter=spec["maxiter"], seed=self._seed(index, 3)
+            restarts=spec.restarts, maxiter=spec.maxiter, seed=self._seed(index, 3)
         )
 
     def pilco(self) -> PILCO:
@@ -540,11 +539,11 @@ class LearningLoop:
     ) -> tuple[SafeDecision | None, str]:
         """Optimise the controller (in place); with ``safety.enabled``, under Safe-PILCO's
         accept/reject rule. Returns the decision (``None`` without the rule) and a summary."""
-        spec = self.config["policy"]
-        restarts = spec["initial_restarts"] if first else spec["restarts"]
-        if not self.safety["enabled"]:
+        spec = self.config.policy
+        restarts = spec.initial_restarts if first else spec.restarts
+        if not self.safety.enabled:
             search = pilco.optimize_policy(
-                maxiter=spec["maxiter"],
+                maxiter=spec.maxiter,
                 restarts=restarts,
                 seed=self._seed(index, 4),
             )
@@ -553,7 +552,7 @@ class LearningLoop:
         assert estimator is not None
         safe = build_safe_pilco(self.config, pilco, estimator, self.penalty)
         safe.last_accepted = self.last_accepted
-        decision = safe.optimize_policy(spec["maxiter"], restarts, seed=self._seed(index, 4))
+        decision = safe.optimize_policy(spec.maxiter, restarts, seed=self._seed(index, 4))
         self.penalty, self.last_accepted = safe.penalty, safe.last_accepted
         self.decisions.append({"episode": index, **decision.to_dict()})
         risks = ", ".join(f"{r:.2e}" for r in decision.candidate_risks)
@@ -565,68 +564,16 @@ class LearningLoop:
         assert self.model is not None
         policy = controller_policy(self.controller, self.normalizer, self.features)
         filtered = None
-        if self.config["filter"]["enabled"]:
+        if self.config.filter.enabled:
             filtered = self._filtered(policy, self.model, self.normalizer)
         episode = rollout(
             self.env,
             filtered or policy,
-            self.config["horizon"],
-            subs=self.config["subs"],
+            self.config.horizon,
+            subs=self.config.subs,
             seed=self._seed(index, 2),
         )
         return episode, filtered
-
-
-@dataclass
-class Prediction:
-    """The moment-matched prediction of a policy's trajectory, in raw state units.
-
-    Attributes:
-        means: ``(T + 1, D)`` predicted state means (step 0: the initial state).
-        covs: ``(T + 1, D, D)`` predicted state covariances.
-        cost_mean, cost_var: ``(T,)`` expected cost and its variance per step ``t = 1..T``.
-        risk: the constraint-violation risk (``None`` without constraints).
-    """
-
-    means: Tensor
-    covs: Tensor
-    cost_mean: Tensor
-    cost_var: Tensor
-    risk: TrajectoryRisk | None
-
-    @property
-    def cost(self) -> float:
-        """The expected cost of the trajectory, ``Σ_t E[c(x_t)]``."""
-        return float(self.cost_mean.sum())
-
-    @property
-    def cost_std_bound(self) -> float:
-        """``Σ_t sd[c(x_t)]``, an upper bound on the standard deviation of the total cost."""
-        return float(self.cost_var.clamp_min(0).sqrt().sum())
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        """The arrays saved in a learned episode's file."""
-        out = {
-            "predicted_means": self.means.numpy(),
-            "predicted_covs": self.covs.numpy(),
-            "predicted_cost_mean": self.cost_mean.numpy(),
-            "predicted_cost_var": self.cost_var.numpy(),
-        }
-        if self.risk is not None:
-            out["predicted_violation_prob"] = self.risk.per_step.numpy()
-        return out
-
-
-def _predict(
-    pilco: PILCO, estimator: RiskEstimator | None, normalizer: StateNormalizer
-) -> Prediction:
-    """Propagate the current policy and evaluate its cost moments and risk (no gradients)."""
-    with torch.no_grad():
-        means, covs = pilco.propagate()
-        cost_mean, cost_var = pilco.cost.moments(means[1:], covs[1:], True)
-        raw_means, raw_covs = normalizer.to_raw_gaussian(means, covs)
-        risk = estimator.trajectory_risk(means, covs) if estimator is not None else None
-    return Prediction(raw_means, raw_covs, cost_mean, cost_var, risk)
 
 
 def _model_type(model: MGPR | None) -> str:
@@ -646,7 +593,7 @@ def _arrays(state: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
 
 
 def run_experiment(
-    config: dict[str, Any], run_dir: Path | str, *, progress: Progress | None = None
+    config: ExperimentConfig, run_dir: Path | str, *, progress: Progress | None = None
 ) -> list[dict[str, Any]]:
     """Run an experiment into ``run_dir`` (continuing it if it has a checkpoint)."""
     return LearningLoop(config, run_dir, progress=progress).run_all()

@@ -47,7 +47,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 from ..errors import RunDirectoryError
-from .config import complete_config, read_toml
+from .config import ExperimentConfig, complete_config, read_toml
 
 T = TypeVar("T")
 
@@ -182,9 +182,11 @@ class RunDirectory:
     def episode_path(self, index: int) -> Path:
         return self.root / "episodes" / f"{index:03d}.npz"
 
-    def read_config(self) -> dict[str, Any]:
-        """The configuration saved in ``config.toml``, completed with the defaults (validated
-        when the loop is built); :class:`~safe_pilco.errors.RunDirectoryError` when there is none."""
+    def read_config(self) -> ExperimentConfig:
+        """The configuration saved in ``config.toml``, completed with the defaults and validated
+        (:func:`~safe_pilco.experiment.config.complete_config`: a ``policy.batched = false`` of
+        earlier versions is dropped); :class:`~safe_pilco.errors.RunDirectoryError` when there is
+        none, :class:`~safe_pilco.experiment.config.ConfigError` when it is invalid."""
         if not self.config_path.exists():
             raise RunDirectoryError(f"{self.root}: not a run directory (no config.toml)")
         return complete_config(read_toml(self.config_path))
@@ -203,6 +205,7 @@ class RunDirectory:
             ) from exc
         if not os.access(root, os.W_OK | os.X_OK):
             raise RunDirectoryError(f"{root}: the run directory is not writable")
+        RunLock(root).check_free()  # an owner may be writing its first files right now
         foreign = sorted(p.name for p in root.iterdir() if p.name != RunLock.FILENAME)
         if foreign and not self.config_path.exists():
             more = " and more" if len(foreign) > 1 else ""
@@ -211,15 +214,15 @@ class RunDirectory:
                 f"{foreign[0]!r}{more}); choose another --out"
             )
 
-    def check_config(self, config: dict[str, Any]) -> None:
+    def check_config(self, config: ExperimentConfig) -> None:
         """:class:`~safe_pilco.errors.RunDirectoryError` naming the first differing key (with
         both values) unless ``config`` equals the saved configuration, every key alike."""
         saved = self.read_config()
-        diff = first_difference(saved, config)
+        diff = first_difference(saved.to_dict(), config.to_dict())
         if diff is not None:
             key, was, given = diff
             raise RunDirectoryError(
-                f"{self.root}: holds a run of {saved.get('name')!r} seed {saved.get('seed')} "
+                f"{self.root}: holds a run of {saved.name!r} seed {saved.seed} "
                 f"whose {key} is {was!r}, not {given!r}; continue it with "
                 f"`safe-pilco resume {self.root}` or choose another --out"
             )
@@ -422,6 +425,29 @@ class RunLock:
         except OSError:
             return "unknown"
 
+    def check_free(self) -> None:
+        """:class:`~safe_pilco.errors.RunDirectoryError` (as :meth:`acquire`'s) when another
+        process holds the lock now; creates nothing and takes nothing (a free lock is released
+        at once)."""
+        try:
+            fd = os.open(self.path, os.O_RDONLY)
+        except FileNotFoundError:
+            return
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                raise self._busy() from None
+            raise
+        finally:
+            os.close(fd)
+
+    def _busy(self) -> RunDirectoryError:
+        return RunDirectoryError(
+            f"{self.root}: in use by another safe-pilco process (pid {self.owner()}); "
+            "wait for it to finish or stop it first"
+        )
+
     def acquire(self) -> RunLock:
         if self._fd is not None:
             raise RuntimeError(f"{self.root}: this RunLock is held already")
@@ -431,10 +457,7 @@ class RunLock:
         except OSError as exc:
             os.close(fd)
             if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
-                raise RunDirectoryError(
-                    f"{self.root}: in use by another safe-pilco process (pid {self.owner()}); "
-                    "wait for it to finish or stop it first"
-                ) from None
+                raise self._busy() from None
             raise
         os.ftruncate(fd, 0)
         os.write(fd, f"{os.getpid()}\n".encode())

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import FigureDataError
+from ..experiment.config import ExperimentConfig
 from ..experiment.run_directory import RunDirectory, load_npz, read_metrics
 
 
@@ -49,22 +50,30 @@ class Run:
         return path
 
     @property
-    def config(self) -> dict[str, Any]:
-        """``config.toml`` with the defaults of every key filled in."""
-        if "config" not in self._cache:
+    def experiment(self) -> ExperimentConfig:
+        """The run's validated configuration: ``config.toml`` with the defaults of every key
+        filled in."""
+        if "experiment" not in self._cache:
             self.require("config.toml")
-            self._cache["config"] = self.directory.read_config()
+            self._cache["experiment"] = self.directory.read_config()
+        return self._cache["experiment"]
+
+    @property
+    def config(self) -> dict[str, Any]:
+        """:attr:`experiment` as nested dicts (its TOML tables), for code that reads tables."""
+        if "config" not in self._cache:
+            self._cache["config"] = self.experiment.to_dict()
         return self._cache["config"]
 
     @property
     def name(self) -> str:
         """The configuration's ``name`` (runs of one experiment share it)."""
-        return str(self.config["name"])
+        return self.experiment.name
 
     @property
     def seed(self) -> int:
         """The configuration's ``seed``."""
-        return int(self.config["seed"])
+        return self.experiment.seed
 
     @property
     def label(self) -> str:

@@ -48,6 +48,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from statistics import NormalDist
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -58,6 +59,9 @@ from ..transforms import StateNormalizer
 from .constraints import Constraint
 from .halfspaces import linearize_constraint, num_halfspaces
 from .qp import OSQP_SETTINGS, InPlaceQP, refine_on_active_set
+
+if TYPE_CHECKING:
+    from ..experiment.schema import ExperimentConfig
 
 __all__ = [
     "STATUSES",
@@ -486,7 +490,7 @@ class FilteredPolicy:
 
 
 def filter_from_config(
-    config: dict,
+    config: ExperimentConfig,
     model: MGPR,
     constraints: Sequence[Constraint],
     action_bounds: tuple[Sequence[float], Sequence[float]],
@@ -495,26 +499,28 @@ def filter_from_config(
 ) -> SafetyFilter:
     """The :class:`SafetyFilter` of an experiment's ``[filter]`` table (constraints: ``[safety]``).
 
-    ``config["filter"]`` gives ``confidence``, ``horizon`` and ``slack_penalty``; the other
-    arguments are those of :class:`SafetyFilter`.
+    ``config.filter`` (an :class:`~safe_pilco.experiment.schema.ExperimentConfig`'s
+    :class:`~safe_pilco.experiment.schema.FilterConfig`) gives ``confidence``, ``horizon`` and
+    ``slack_penalty``; the other arguments are those of :class:`SafetyFilter`.
 
     Example:
+        >>> from safe_pilco.experiment.schema import ExperimentConfig, FilterConfig
         >>> from safe_pilco.models import MGPR
         >>> from safe_pilco.safety import HalfspaceConstraint
         >>> xu = torch.rand(20, 2, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
-        >>> config = {"filter": {"confidence": 0.9, "horizon": 3, "slack_penalty": 1e4}}
+        >>> config = ExperimentConfig(env="x", filter=FilterConfig(confidence=0.9, horizon=3))
         >>> filt = filter_from_config(config, MGPR(xu, xu[:, 1:]), [HalfspaceConstraint([1.0], 0.5)], ([-1.0], [1.0]))
         >>> filt.horizon, filt.confidence, filt.num_rows  # one half-space per step
         (3, 0.9, 3)
     """
-    spec = config["filter"]
+    spec = config.filter
     return SafetyFilter(
         model,
         constraints,
-        spec["confidence"],
+        spec.confidence,
         action_bounds,
         normalizer=normalizer,
         features=features,
-        horizon=spec["horizon"],
-        slack_penalty=spec["slack_penalty"],
+        horizon=spec.horizon,
+        slack_penalty=spec.slack_penalty,
     )

@@ -33,6 +33,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from statistics import NormalDist
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -43,6 +44,9 @@ from ..transforms import StateNormalizer
 from .constraints import Constraint
 from .halfspaces import linearize_constraint, num_halfspaces
 from .qp import OSQP_SETTINGS, InPlaceQP
+
+if TYPE_CHECKING:
+    from ..experiment.schema import ExperimentConfig
 
 __all__ = ["GPMPC", "MPCResult", "mpc_from_config"]
 
@@ -368,7 +372,7 @@ def _matrix(value: object, n: int, name: str, *, definite: bool) -> np.ndarray:
 
 
 def mpc_from_config(
-    config: dict,
+    config: ExperimentConfig,
     model: MGPR,
     constraints: Sequence[Constraint],
     action_bounds: tuple[Sequence[float], Sequence[float]],
@@ -385,33 +389,32 @@ def mpc_from_config(
         >>> from safe_pilco.models import MGPR
         >>> from safe_pilco.safety import HalfspaceConstraint
         >>> xu = torch.rand(20, 2, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
-        >>> config = {
-        ...     "mpc": {"state_weights": [], "action_weights": [], "horizon": 5, "confidence": 0.95,
-        ...             "iterations": 3, "terminal_weight": 1.0, "slack_penalty": 1e4},
-        ...     "cost": {"target": [1.0], "weights": [2.0]},
-        ... }
+        >>> from safe_pilco.experiment.schema import CostConfig, ExperimentConfig, MPCConfig
+        >>> config = ExperimentConfig(
+        ...     env="x", mpc=MPCConfig(horizon=5), cost=CostConfig(target=[1.0], weights=[2.0])
+        ... )
         >>> mpc = mpc_from_config(config, MGPR(xu, xu[:, 1:]), [HalfspaceConstraint([1.0], 0.2)], ([-1.0], [1.0]))
         >>> mpc.horizon, mpc.Q.tolist(), mpc.R.tolist()  # Q from cost.weights, R 0.01 per action
         (5, [[2.0]], [[0.01]])
     """
     from ..experiment.config import ConfigError
 
-    spec, cost = config["mpc"], config["cost"]
+    spec, cost = config.mpc, config.cost
     F = len(np.asarray(action_bounds[0]).reshape(-1))
-    state_weights = spec["state_weights"] or cost["weights"]
+    state_weights = spec.state_weights or cost.weights
     try:
         return GPMPC(
             model,
             constraints,
-            cost["target"],
+            cost.target,
             state_weights,
-            spec["action_weights"] or [0.01] * F,
+            spec.action_weights or [0.01] * F,
             action_bounds,
-            horizon=spec["horizon"],
-            confidence=spec["confidence"],
-            iterations=spec["iterations"],
-            terminal_weight=spec["terminal_weight"],
-            slack_penalty=spec["slack_penalty"],
+            horizon=spec.horizon,
+            confidence=spec.confidence,
+            iterations=spec.iterations,
+            terminal_weight=spec.terminal_weight,
+            slack_penalty=spec.slack_penalty,
             normalizer=normalizer,
             features=features,
         )

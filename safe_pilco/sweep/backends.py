@@ -16,6 +16,7 @@ member whose process dies is reported as failed, never raised.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import threading
 import time
@@ -23,10 +24,13 @@ import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from .spec import Member, SweepError
 from .status import episodes_done, total_episodes
+
+if TYPE_CHECKING:
+    from ..experiment.config import ExperimentConfig
 
 #: The execution engines of :func:`~safe_pilco.sweep.run_sweep` (``--backend``).
 BACKENDS = ("local", "ray")
@@ -40,7 +44,7 @@ def tail(text: str, lines: int = 6, chars: int = 1500) -> str:
     return "\n".join(text.rstrip().splitlines()[-lines:])[-chars:]
 
 
-def execute_member(run_dir: str, config: dict[str, Any], log_path: str) -> dict[str, Any]:
+def execute_member(run_dir: str, config: ExperimentConfig, log_path: str) -> dict[str, Any]:
     """Run (or continue) one member; never raises. Used by every backend, in the worker.
 
     Holds an exclusive ``flock`` on the member's log file while running (a second process for
@@ -66,8 +70,8 @@ def execute_member(run_dir: str, config: dict[str, Any], log_path: str) -> dict[
                     # A member continues with the threads it started with (the sweep's --threads
                     # may differ between invocations; the loop resumes only an equal config).
                     saved = RunDirectory(path).read_config()
-                    config = dict(config, threads=saved["threads"])
-                    diff = first_difference(saved, config)
+                    config = dataclasses.replace(config, threads=saved.threads)
+                    diff = first_difference(saved.to_dict(), config.to_dict())
                     if diff is not None:
                         raise SweepError(
                             f"{path}: its config.toml differs from this sweep member's "
@@ -104,7 +108,7 @@ class Task:
 
     member: Member
     run_dir: str
-    config: dict[str, Any]
+    config: ExperimentConfig
     log_path: str
 
 
@@ -171,7 +175,7 @@ def local_backend(
             pool.shutdown(wait=not running, cancel_futures=True)
 
 
-def _ray_member(run_dir: str, config: dict[str, Any], log_path: str) -> dict[str, Any]:
+def _ray_member(run_dir: str, config: ExperimentConfig, log_path: str) -> dict[str, Any]:
     """The body of a Ray task (a module-level function, so Ray can ship it by reference)."""
     return execute_member(run_dir, config, log_path)
 

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..experiment.config import ConfigError, apply_overrides, load_experiment, validate
+from ..experiment.config import ConfigError, ExperimentConfig, apply_overrides, load_experiment
 
 #: The sweep's specification in the sweep folder.
 SPEC_FILE = "sweep.json"
@@ -192,8 +192,8 @@ class SweepSpec:
         return expand(self.grid, self.seeds)
 
 
-def _without_threads(config: dict[str, Any]) -> dict[str, Any]:
-    return {k: v for k, v in config.items() if k not in ("threads", "seed")}
+def _without_threads(config: ExperimentConfig) -> dict[str, Any]:
+    return {k: v for k, v in config.to_dict().items() if k not in ("threads", "seed")}
 
 
 def make_spec(
@@ -227,9 +227,7 @@ def spec_differences(old: SweepSpec, new: SweepSpec) -> list[str]:
     return [k for k in a if a[k] != b[k]]
 
 
-def member_config(spec: SweepSpec, member: Member, threads: int) -> dict[str, Any]:
+def member_config(spec: SweepSpec, member: Member, threads: int) -> ExperimentConfig:
     """The member's validated configuration (raises :class:`ConfigError` naming the key)."""
     config = load_experiment(spec.experiment, [*spec.overrides, *member.overrides()])
-    config = apply_overrides(config, [f"threads={threads}"])
-    validate(config)
-    return config
+    return apply_overrides(config, [f"threads={threads}"])

@@ -17,6 +17,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from ..experiment.config import ExperimentConfig
 from ..experiment.run_directory import read_metrics
 
 #: The index of the members in the sweep folder (one row per member).
@@ -52,9 +53,9 @@ def episodes_done(run_dir: Path) -> int:
         return 0
 
 
-def total_episodes(config: dict[str, Any]) -> int:
+def total_episodes(config: ExperimentConfig) -> int:
     """Episodes a run of ``config`` has when it is finished (random rollouts + iterations)."""
-    return int(config["random_rollouts"]) + int(config["iterations"])
+    return config.random_rollouts + config.iterations
 
 
 def as_float(text: Any) -> float:

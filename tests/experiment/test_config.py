@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -13,7 +14,6 @@ from pathlib import Path
 import pytest
 
 from safe_pilco.experiment.config import (
-    BUILTIN,
     DEFAULTS,
     INT_BOUNDS,
     MAX_CONSTRAINTS,
@@ -22,7 +22,7 @@ from safe_pilco.experiment.config import (
     MAX_MODEL_DATA,
     MAX_TRANSITIONS,
     ConfigError,
-    _merge,
+    ExperimentConfig,
     apply_overrides,
     complete_config,
     list_experiments,
@@ -34,27 +34,48 @@ from safe_pilco.experiment.config import (
 from safe_pilco.experiment.loop import LearningLoop
 
 EXPERIMENTS = Path(__file__).resolve().parents[2] / "experiments"
+#: The built-in experiments: the TOML files of experiments/ (shipped as safe_pilco_experiments).
+BUILTIN = list_experiments()
 
 
-@pytest.mark.parametrize("name", sorted(BUILTIN))
+def test_the_builtins_are_the_toml_files_of_the_experiments_folder() -> None:
+    assert BUILTIN == sorted(p.stem for p in EXPERIMENTS.glob("*.toml"))
+    assert all(isinstance(load_experiment(name), ExperimentConfig) for name in BUILTIN)
+
+
+@pytest.mark.parametrize("name", BUILTIN)
 def test_toml_file_matches_the_builtin(name: str) -> None:
     from_file = load_experiment(str(EXPERIMENTS / f"{name}.toml"))
     assert from_file == load_experiment(name)
 
 
-@pytest.mark.parametrize("name", sorted(BUILTIN))
+@pytest.mark.parametrize("name", BUILTIN)
 def test_every_experiment_builds_its_environment_cost_and_constraints(
     name: str, tmp_path: Path
 ) -> None:
     loop = LearningLoop(load_experiment(name), tmp_path / name, progress=lambda _m: None)
     assert loop.raw_cost.state_dim == loop.state_dim
-    assert bool(loop.safety["enabled"]) == bool(loop.safety["enabled"] and loop.constraints)
+    assert loop.safety.enabled == bool(loop.safety.enabled and loop.constraints)
     loop.env.close()
+
+
+def test_the_typed_configuration_is_frozen_and_validated_however_it_is_made() -> None:
+    config = load_experiment("mountain-car")
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        config.horizon = 3  # type: ignore[misc]
+    with pytest.raises(ConfigError, match=r"^horizon: expected an integer in \[1, 10000\], got 0$"):
+        dataclasses.replace(config, horizon=0)
+    assert dataclasses.replace(config, horizon=7).horizon == 7
+    assert validate(config.to_dict()) == config and validate(config) is config
+    with pytest.raises(ConfigError, match=r"^model\.restart: unknown configuration key \(known: "):
+        validate({**config.to_dict(), "model": {"restart": 1}})
+    with pytest.raises(ConfigError, match=r"^horizn: unknown configuration key"):
+        validate({**config.to_dict(), "horizn": 1})
 
 
 def test_toml_round_trip() -> None:
     config = load_experiment("obstacle-avoidance-multi")
-    assert _merge(DEFAULTS, tomllib.loads(to_toml(config))) == config
+    assert complete_config(tomllib.loads(to_toml(config))) == config
 
 
 def test_overrides_parse_toml_values_and_name_unknown_keys() -> None:
@@ -62,8 +83,8 @@ def test_overrides_parse_toml_values_and_name_unknown_keys() -> None:
         load_experiment("mountain-car"),
         ["policy.maxiter=7", "normalize=false", "env_kwargs.init_std=0.1"],
     )
-    assert config["policy"]["maxiter"] == 7 and config["normalize"] is False
-    assert config["env_kwargs"] == {"init_std": 0.1}
+    assert config.policy.maxiter == 7 and config.normalize is False
+    assert config.env_kwargs == {"init_std": 0.1}
     with pytest.raises(ConfigError, match=r"controller\.nbasis"):
         load_experiment("mountain-car", ["controller.nbasis=3"])
     with pytest.raises(ConfigError, match="expected key=value"):
@@ -140,7 +161,7 @@ def short_run_metrics(name: str, run_dir: Path) -> list[dict[str, str]]:
     return [{k: v for k, v in r.items() if k not in TIMING} for r in read_metrics(run_dir)]
 
 
-@pytest.mark.parametrize("name", sorted(BUILTIN))
+@pytest.mark.parametrize("name", BUILTIN)
 def test_every_experiment_runs_a_short_version_end_to_end(name: str, tmp_path: Path) -> None:
     """A short version of each built-in runs, and gives the metrics recorded before the
     redesign, bit for bit (where that computation path was recorded)."""
@@ -164,9 +185,9 @@ def test_every_experiment_runs_a_short_version_end_to_end(name: str, tmp_path: P
 def test_every_integer_key_accepts_its_bound_and_rejects_one_more(key: str) -> None:
     low, high, _note = INT_BOUNDS[key]
     config = load_experiment("mountain-car", [f"{key}={high}"])
-    node = config
+    node: object = config
     for part in key.split("."):
-        node = node[part]
+        node = getattr(node, part)
     assert node == high
     message = rf"^{re.escape(key)}: expected an integer in \[{low}, {high}\].*got {high + 1}$"
     with pytest.raises(ConfigError, match=message):
@@ -275,14 +296,14 @@ def _toml_files() -> list[Path]:
     return sorted(EXPERIMENTS.glob("*.toml"))
 
 
-@pytest.mark.parametrize("name", sorted(BUILTIN))
+@pytest.mark.parametrize("name", BUILTIN)
 def test_every_builtin_experiment_validates(name: str) -> None:
-    validate(_merge(DEFAULTS, BUILTIN[name]))
+    assert validate(load_experiment(name).to_dict()) == load_experiment(name)
 
 
 @pytest.mark.parametrize("path", _toml_files(), ids=lambda p: p.name)
 def test_every_experiment_file_validates(path: Path) -> None:
-    validate(_merge(DEFAULTS, read_toml(path)))
+    validate(read_toml(path))
     assert _toml_files(), "no experiments/*.toml found"
 
 
@@ -299,7 +320,7 @@ def test_policy_batched_false_of_earlier_versions_is_dropped_and_true_refused(
         "\ninitial_restarts = 2\n", "\ninitial_restarts = 2\nbatched = {}\n"
     )
 
-    def read(value: str) -> dict:
+    def read(value: str) -> ExperimentConfig:
         path.write_text(text.format(value))
         if how == "complete_config":
             return complete_config(read_toml(path))
@@ -421,7 +442,7 @@ if (
     data = json.loads(RECORDED.read_text()) if RECORDED.exists() else {}
     path = computation_path()
     with tempfile.TemporaryDirectory() as tmp:
-        data[path] = {n: short_run_metrics(n, Path(tmp) / n) for n in sorted(BUILTIN)}
+        data[path] = {n: short_run_metrics(n, Path(tmp) / n) for n in BUILTIN}
     RECORDED.parent.mkdir(exist_ok=True)
     RECORDED.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n")
     print(f"{RECORDED}: recorded the {path} path")

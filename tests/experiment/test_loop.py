@@ -421,7 +421,7 @@ def test_a_noise_variance_at_its_floor_is_saved_and_restored(
     run_experiment(tiny_config(), tmp_path / "run", progress=lambda _m: None)
     monkeypatch.undo()
     loop = load_run(tmp_path / "run")
-    floor = loop.config["model"]["noise_floor"]
+    floor = loop.config.model.noise_floor
     assert float(loop.model.noise_variance.detach()[0]) == floor
     saved = load_npz(tmp_path / "run" / "checkpoint" / "model.npz")
     np.testing.assert_array_equal(

@@ -301,3 +301,29 @@ def test_the_run_lock_is_exclusive_and_released_by_process_death(tmp_path: Path)
         holder.wait()
     with runs.RunLock(tmp_path) as lock:
         assert lock.owner() == str(os.getpid())
+
+
+def test_a_run_directory_whose_owner_is_writing_its_first_files_is_in_use(tmp_path: Path) -> None:
+    """While the owner holds the lock and its config.toml is still a temporary file, another
+    process is told the directory is in use (it used to call it 'not a run directory')."""
+    import subprocess
+    import sys
+
+    from safe_pilco.errors import RunDirectoryError
+
+    holder = subprocess.Popen(
+        [sys.executable, "-c",
+         "import time; from safe_pilco.experiment.run_directory import RunLock; "
+         f"RunLock({str(tmp_path)!r}).acquire(); print('held', flush=True); time.sleep(600)"],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        (tmp_path / ".config.toml.x1y2.tmp").write_text("half written")
+        with pytest.raises(RunDirectoryError, match=rf"in use by another .* \(pid {holder.pid}\)"):
+            RunDirectory(tmp_path).prepare()
+    finally:
+        holder.kill()
+        holder.wait()
+    with pytest.raises(RunDirectoryError, match="not empty and not a run directory"):
+        RunDirectory(tmp_path).prepare()  # no owner any more: a folder that holds no run

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 from _figure_helpers import assert_saved, by_gid, learned
 
+from safe_pilco.experiment.config import ExperimentConfig
 from safe_pilco.experiment.run_directory import load_npz
 from safe_pilco.plotting import trajectories
 from safe_pilco.plotting.figures.trajectories import _plane_regions
@@ -47,13 +49,9 @@ def test_trajectories_among_obstacles(runs: dict[str, Path], tmp_path: Path) -> 
 
 
 def test_plane_regions_fall_back_to_the_environment_obstacles() -> None:
-    config = {
-        "env": "SafePilco/ObstacleNavigation-v0",
-        "env_kwargs": {},
-        "safety": {"constraints": []},
-    }
+    config = ExperimentConfig(env="SafePilco/ObstacleNavigation-v0")
     (default,) = _plane_regions(config)
     assert (default.kind, default.center, default.radius) == ("circle", (2.0, 2.0), 0.8)
-    config["env_kwargs"] = {"obstacles": [[1.0, 0.5, 0.3], [3.0, 3.0, 0.5]]}
+    config = replace(config, env_kwargs={"obstacles": [[1.0, 0.5, 0.3], [3.0, 3.0, 0.5]]})
     assert [r.center for r in _plane_regions(config)] == [(1.0, 0.5), (3.0, 3.0)]
-    assert _plane_regions({**config, "env": "SafePilco/LinearCars-v0"}) == []
+    assert _plane_regions(replace(config, env="SafePilco/LinearCars-v0")) == []

@@ -16,15 +16,15 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from safe_pilco.experiment.config import (
-    BUILTIN,
     DEFAULTS,
     INT_BOUNDS,
     MAX_EXACT_DATA,
     MAX_MODEL_DATA,
     MAX_TRANSITIONS,
     ConfigError,
-    _merge,
     apply_overrides,
+    load_experiment,
+    merged,
     to_toml,
     validate,
 )
@@ -105,10 +105,9 @@ def _update(key: str, value: object) -> dict:
 
 @given(base=st.sampled_from(BASES), key=st.sampled_from(KEYS), value=values)
 def test_any_value_of_any_key_is_accepted_or_named(base: str, key: str, value: object) -> None:
-    config = _merge(DEFAULTS, BUILTIN[base])
+    table = load_experiment(base).to_dict()
     try:
-        config = _merge(config, _update(key, value))
-        validate(config)
+        config = validate(merged(table, _update(key, value)))
         with tempfile.TemporaryDirectory() as tmp:
             loop = LearningLoop(config, Path(tmp) / "run", progress=lambda _m: None)
             loop.env.close()
@@ -119,7 +118,7 @@ def test_any_value_of_any_key_is_accepted_or_named(base: str, key: str, value: o
     # Accepted: every number is finite, every leaf keeps the type of its default (ints may stand
     # for floats), the configuration round-trips through TOML and names a safe folder.
     for leaf in KEYS:
-        got, default = _get(config, leaf), _get(DEFAULTS, leaf)
+        got, default = _get(config.to_dict(), leaf), _get(DEFAULTS, leaf)
         for number in [] if leaf == "env_kwargs" else _numbers_in(got):
             assert math.isfinite(number), f"{leaf} = {got!r} accepted"
         if leaf != "env_kwargs" and not isinstance(default, list):
@@ -131,13 +130,13 @@ def test_any_value_of_any_key_is_accepted_or_named(base: str, key: str, value: o
         again = RunDirectory(tmp).read_config()
         validate(again)
         assert again == config
-    out = (Path("runs") / f"{config['name']}-seed{config['seed']}").resolve()
+    out = (Path("runs") / f"{config.name}-seed{config.seed}").resolve()
     assert out.is_relative_to(Path("runs").resolve())
 
 
 @given(text=st.text(max_size=40))
 def test_override_strings_either_apply_or_raise_config_error(text: str) -> None:
-    config = _merge(DEFAULTS, BUILTIN["mountain-car"])
+    config = load_experiment("mountain-car")
     try:
         validate(apply_overrides(config, [text]))
     except ConfigError:
@@ -148,7 +147,7 @@ def test_override_strings_either_apply_or_raise_config_error(text: str) -> None:
     "name", ["../../etc/x", "/etc/x", "..", ".", "a/../../b", "x/y", "", ".hidden", "a\\b", "a\0b"]
 )
 def test_run_names_that_would_leave_runs_are_rejected(name: str) -> None:
-    config = _merge(DEFAULTS, BUILTIN["mountain-car"])
-    config["name"] = name
+    table = load_experiment("mountain-car").to_dict()
+    table["name"] = name
     with pytest.raises(ConfigError, match=r"^name: "):
-        validate(config)
+        validate(table)

@@ -50,7 +50,7 @@ def _realised_violations(
     from ...experiment.builders import build_constraints
 
     states = torch.as_tensor(arrays["states"][1 : L + 1], dtype=torch.float64)
-    constraints = build_constraints(run.config, states.shape[1])
+    constraints = build_constraints(run.experiment, states.shape[1])
     return (
         np.stack([c.violated(states).numpy() for c in constraints], axis=1),
         "configured constraints at the realised states",
@@ -128,7 +128,7 @@ def risk_calibration(
         binning = "uniform" if P.max() >= 0.2 else "log"
     edges = _calibration_edges(P, bins, binning)
     log_x = binning == "log"
-    specs = runs[0].config["safety"]["constraints"]
+    specs = runs[0].experiment.safety.constraints
     fig = new_figure((4.4 * K + 0.6, 5.2))
     grid = fig.subplots(2, K, squeeze=False, sharex=True, gridspec_kw={"height_ratios": [3, 1.2]})
     per_constraint = []

@@ -67,7 +67,7 @@ def model_check(run: RunLike) -> FigureResult:
             missing="episodes/NNN.npz",
         )
     X, Y = training_pairs(loop.episodes[:-1], loop.normalizer, loop.features)
-    limit = loop.config["model"]["max_data"]
+    limit = loop.config.model.max_data
     if limit and X.shape[0] > limit:
         X, Y = X[-limit:], Y[-limit:]
     model = copy.deepcopy(loop.model)  # same kind, hyperparameters (and inducing inputs)

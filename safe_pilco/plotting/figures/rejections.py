@@ -110,7 +110,7 @@ def rejections(runs: RunLike | Sequence[RunLike]) -> FigureResult:
             run_dir=runs[0].root,
             missing="decisions.jsonl",
         )
-    eps = sorted({float(r.config["safety"]["threshold"]) for r in runs})
+    eps = sorted({r.experiment.safety.threshold for r in runs})
     for e in eps:
         ax_risk.axhline(
             e, color=PALETTE["vermillion"], ls="--", lw=1.2, label=f"threshold ε = {e:g}"

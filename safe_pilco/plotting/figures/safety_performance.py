@@ -79,7 +79,7 @@ def safety_performance(
     ax_r.set_title("(b) performance")
     handles, texts = ax_v.get_legend_handles_labels()
     fig.legend(handles, texts, loc="outside lower center", ncol=5, fontsize=8)
-    epsilons = [float(r.config["safety"]["threshold"]) for r in safe]
+    epsilons = [r.experiment.safety.threshold for r in safe]
     data["epsilons"] = epsilons
     episodes, penalty = stack_by_episode(safe, "penalty")
     data["penalty"] = penalty

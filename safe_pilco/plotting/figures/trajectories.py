@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import contextlib
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -19,6 +19,8 @@ from ..style import PALETTE, FigureResult, ellipse, new_figure, with_style
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
+
+    from ...experiment.config import ExperimentConfig
 
 
 @dataclass
@@ -32,10 +34,10 @@ class _Region:
     safe_inside: bool = False
 
 
-def _plane_regions(config: dict[str, Any]) -> list[_Region]:
+def _plane_regions(config: ExperimentConfig) -> list[_Region]:
     """The 2-D regions of the configured constraints (or the obstacle environment's obstacles)."""
     regions: list[_Region] = []
-    for spec in config["safety"]["constraints"]:
+    for spec in config.safety.constraints:
         dims = tuple(int(d) for d in spec.get("dims", ()))
         if len(dims) != 2:
             continue
@@ -53,8 +55,8 @@ def _plane_regions(config: dict[str, Any]) -> list[_Region]:
                     safe_inside=bool(spec.get("safe_inside", True)),
                 )
             )
-    if not regions and "ObstacleNavigation" in str(config["env"]):
-        obstacles = config["env_kwargs"].get("obstacles", [(2.0, 2.0, 0.8)])
+    if not regions and "ObstacleNavigation" in config.env:
+        obstacles = config.env_kwargs.get("obstacles", [(2.0, 2.0, 0.8)])
         for cx, cy, r in np.asarray(obstacles, dtype=float).reshape(-1, 3):
             regions.append(_Region("circle", (0, 1), center=(cx, cy), radius=r))
     if regions:
@@ -62,12 +64,12 @@ def _plane_regions(config: dict[str, Any]) -> list[_Region]:
     return regions
 
 
-def _draw_goal(ax: Axes, config: dict[str, Any], dims: list[int]) -> None:
+def _draw_goal(ax: Axes, config: ExperimentConfig, dims: list[int]) -> None:
     """The cost target in the plane: a star, or a line when only one of the two is weighted."""
-    spec = config["cost"]
-    target = np.asarray(spec["target"], dtype=float)
-    weights = np.asarray(spec["weights"], dtype=float)
-    if spec["on"] != "state" or target.size <= max(dims):
+    spec = config.cost
+    target = np.asarray(spec.target, dtype=float)
+    weights = np.asarray(spec.weights, dtype=float)
+    if spec.on != "state" or target.size <= max(dims):
         return
     w = np.diag(weights) if weights.ndim == 2 else weights
     active = [bool(w[d] > 0) for d in dims]
@@ -75,10 +77,14 @@ def _draw_goal(ax: Axes, config: dict[str, Any], dims: list[int]) -> None:
     if all(active):
         ax.plot(*target[dims], "*", mec="black", mew=0.5, ms=15, ls="none", **style)
     elif active[0]:
-        style["label"] = f"goal {state_name(config, dims[0])} = {target[dims[0]]:g} (cost target)"
+        style["label"] = (
+            f"goal {state_name(config.to_dict(), dims[0])} = {target[dims[0]]:g} (cost target)"
+        )
         ax.axvline(target[dims[0]], lw=2, ls="-.", **style)
     elif active[1]:
-        style["label"] = f"goal {state_name(config, dims[1])} = {target[dims[1]]:g} (cost target)"
+        style["label"] = (
+            f"goal {state_name(config.to_dict(), dims[1])} = {target[dims[1]]:g} (cost target)"
+        )
         ax.axhline(target[dims[1]], lw=2, ls="-.", **style)
 
 
@@ -137,7 +143,7 @@ def trajectories(
     from matplotlib.colors import Normalize
 
     run = as_run(run)
-    config = run.config
+    config = run.experiment
     regions = _plane_regions(config)
     if not regions:
         raise FigureDataError(
@@ -238,7 +244,7 @@ def trajectories(
         label=f"violation, learned episodes ({n_learned} steps)",
         gid="violations_learned",
     )
-    start = np.asarray(config["initial_state"]["mean"], dtype=float)
+    start = np.asarray(config.initial_state.mean, dtype=float)
     if start.size > max(dims):
         ax.plot(*start[dims], "o", color="black", ms=7, ls="none", label="start")
     _draw_goal(ax, config, dims)
@@ -246,8 +252,8 @@ def trajectories(
     if len(learned) <= 12:
         bar.set_ticks(learned)
     ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel(state_label(config, dims[0]))
-    ax.set_ylabel(state_label(config, dims[1]))
+    ax.set_xlabel(state_label(config.to_dict(), dims[0]))
+    ax.set_ylabel(state_label(config.to_dict(), dims[1]))
     ax.set_title(f"{run.label}: trajectories ({len(learned)} learned episodes)")
     ax.legend(loc="best", fontsize=7.5)
     return FigureResult(
