@@ -381,13 +381,7 @@ class LearningLoop:
             results.append(mpc.plan(state))
             return results[-1].action
 
-        episode = rollout(
-            self.env,
-            policy,
-            self.config.horizon,
-            subs=self.config.subs,
-            seed=self._seed(index, 2),
-        )
+        episode = self._rollout(policy, index)
         t3 = time.perf_counter()
         arrays = {
             "mpc_seconds": np.array([r.seconds for r in results]),
@@ -406,6 +400,12 @@ class LearningLoop:
             f"{bool(row['success'])}"
         )
 
+    def _rollout(self, policy: Policy, index: int) -> Episode:
+        """Episode ``index`` on the environment under ``policy`` (its reset seeded by the index)."""
+        return rollout(
+            self.env, policy, self.config.horizon, subs=self.config.subs, seed=self._seed(index, 2)
+        )
+
     def _random_episode(self, index: int) -> None:
         t0 = time.perf_counter()
         rng = np.random.default_rng(self._seed(index, 1))
@@ -413,13 +413,7 @@ class LearningLoop:
         filtered = None
         if self.config.filter.enabled and self.config.filter.explore and index > 0:
             filtered = self._filtered(policy, *self._exploration_model(index))
-        episode = rollout(
-            self.env,
-            filtered or policy,
-            self.config.horizon,
-            subs=self.config.subs,
-            seed=self._seed(index, 2),
-        )
+        episode = self._rollout(filtered or policy, index)
         seconds = time.perf_counter() - t0
         extra = {} if filtered is None else {"interventions": filtered.interventions}
         row = self._episode_row(
@@ -566,13 +560,7 @@ class LearningLoop:
         filtered = None
         if self.config.filter.enabled:
             filtered = self._filtered(policy, self.model, self.normalizer)
-        episode = rollout(
-            self.env,
-            filtered or policy,
-            self.config.horizon,
-            subs=self.config.subs,
-            seed=self._seed(index, 2),
-        )
+        episode = self._rollout(filtered or policy, index)
         return episode, filtered
 
 

@@ -2,16 +2,21 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import pathlib
 import shutil
+import subprocess
+import sys
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from safe_pilco.errors import RunDirectoryError
 from safe_pilco.experiment import run_directory as runs
 from safe_pilco.experiment.run_directory import CheckpointWarning, RunDirectory, load_npz
 
@@ -280,25 +285,28 @@ def test_first_difference_names_the_first_differing_key_path() -> None:
     assert runs.first_difference(a, {**a, "new": 1}) == ("new", "<absent>", 1)
 
 
-def test_the_run_lock_is_exclusive_and_released_by_process_death(tmp_path: Path) -> None:
-    import subprocess
-    import sys
-
-    from safe_pilco.errors import RunDirectoryError
-
+@contextlib.contextmanager
+def _lock_held_by_another_process(root: Path) -> Iterator[int]:
+    """A child process holds the run lock of ``root`` meanwhile; yields its pid. The child is
+    SIGKILLed at the end (no clean-up runs in it)."""
     holder = subprocess.Popen(
         [sys.executable, "-c",
-         "import sys, time; from safe_pilco.experiment.run_directory import RunLock; "
-         f"RunLock({str(tmp_path)!r}).acquire(); print('held', flush=True); time.sleep(600)"],
+         "import time; from safe_pilco.experiment.run_directory import RunLock; "
+         f"RunLock({str(root)!r}).acquire(); print('held', flush=True); time.sleep(600)"],
         stdout=subprocess.PIPE, text=True,
     )  # fmt: skip
     try:
-        assert holder.stdout.readline().strip() == "held"
-        with pytest.raises(RunDirectoryError, match=rf"in use by another .* \(pid {holder.pid}\)"):
-            runs.RunLock(tmp_path).acquire()
+        assert holder.stdout is not None and holder.stdout.readline().strip() == "held"
+        yield holder.pid
     finally:
-        holder.kill()  # SIGKILL: no clean-up runs in the holder
+        holder.kill()
         holder.wait()
+
+
+def test_the_run_lock_is_exclusive_and_released_by_process_death(tmp_path: Path) -> None:
+    with _lock_held_by_another_process(tmp_path) as pid:
+        with pytest.raises(RunDirectoryError, match=rf"in use by another .* \(pid {pid}\)"):
+            runs.RunLock(tmp_path).acquire()
     with runs.RunLock(tmp_path) as lock:
         assert lock.owner() == str(os.getpid())
 
@@ -306,24 +314,9 @@ def test_the_run_lock_is_exclusive_and_released_by_process_death(tmp_path: Path)
 def test_a_run_directory_whose_owner_is_writing_its_first_files_is_in_use(tmp_path: Path) -> None:
     """While the owner holds the lock and its config.toml is still a temporary file, another
     process is told the directory is in use (it used to call it 'not a run directory')."""
-    import subprocess
-    import sys
-
-    from safe_pilco.errors import RunDirectoryError
-
-    holder = subprocess.Popen(
-        [sys.executable, "-c",
-         "import time; from safe_pilco.experiment.run_directory import RunLock; "
-         f"RunLock({str(tmp_path)!r}).acquire(); print('held', flush=True); time.sleep(600)"],
-        stdout=subprocess.PIPE, text=True,
-    )  # fmt: skip
-    try:
-        assert holder.stdout.readline().strip() == "held"
+    with _lock_held_by_another_process(tmp_path) as pid:
         (tmp_path / ".config.toml.x1y2.tmp").write_text("half written")
-        with pytest.raises(RunDirectoryError, match=rf"in use by another .* \(pid {holder.pid}\)"):
+        with pytest.raises(RunDirectoryError, match=rf"in use by another .* \(pid {pid}\)"):
             RunDirectory(tmp_path).prepare()
-    finally:
-        holder.kill()
-        holder.wait()
     with pytest.raises(RunDirectoryError, match="not empty and not a run directory"):
         RunDirectory(tmp_path).prepare()  # no owner any more: a folder that holds no run
