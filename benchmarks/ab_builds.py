@@ -67,7 +67,10 @@ def compare(
 
     mean0, cov0 = pilco.propagated_initial_state()
     controller_moments = pilco.controller.moment_matcher()
-    terms, amplitude, kind = controller_moments.se_step_spec(mean0)
+    spec = fused_step.step_spec(controller_moments)
+    if spec is None:
+        raise SystemExit("ab_builds: the controller is not an RBF network (no fused rollout)")
+    terms, amplitude, kind = spec(mean0)
     flat = fused_step._flatten(
         mean0,
         cov0,

@@ -2,14 +2,16 @@
 
 Configuration (issue 2): state dim 4, action dim 1, RBF controller with 50 basis functions,
 T = 40, float64, 2 threads, n training transitions of a smooth synthetic dynamics model.
-Each (n, kernel) runs in a fresh subprocess so that its peak resident memory (``ru_maxrss``) is
-its own. ``torch`` is the pure-torch moment-matching path, ``kernel`` the C++ kernel of the
-``(n, n)`` pass inside the composed torch step, ``fused`` (the default) the whole rollout as one
-C++ operation (``safe_pilco/moments/_se_moments.cpp``) around that kernel
-(``safe_pilco/moments/_fused.cpp``, built on first use); the TF/GPflow reference times are the
-ones measured on this kind of machine (issue 2).
+Each (n, path) runs in a fresh subprocess so that its peak resident memory (``ru_maxrss``) is
+its own. ``torch`` is the pure-torch moment-matching path, ``fused`` (the default) the whole
+rollout as one C++ operation (``safe_pilco/moments/_se_moments.cpp``) around the kernel of the
+``(n, n)`` pass (``safe_pilco/moments/_fused.cpp``, built on first use): the kernel setting
+``"torch"`` / ``"fused"`` (:mod:`safe_pilco.settings`). Older results also have ``kernel`` rows
+(only the ``(n, n)`` pass in C++, in the composed torch step), a path no longer selectable since
+the one switch of issue 22. The TF/GPflow reference times are the ones measured on this kind of
+machine (issue 2).
 
-    python benchmarks/bench_propagation.py [--sizes 100 300 1000] [--paths torch kernel fused]
+    python benchmarks/bench_propagation.py [--sizes 100 300 1000] [--paths torch fused]
         [--isas auto default avx512] [--models exact sparse-300] [--horizons 20 40 80]
         [--features none angle angles2] [--state-dim 4] [--basis 50] [--repeats 5] [--rounds 3]
         [--threads 2] [--out FILE]
@@ -47,6 +49,9 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+
+#: The implementations :func:`select_path` chooses between.
+PATHS = ("torch", "fused")
 
 #: Measured on this kind of machine for the public TensorFlow/GPflow implementation (issue 2).
 REFERENCE_TF = {100: (0.28, 0.9), 300: (1.5, 2.1), 1000: (22.8, 14.3)}
@@ -101,19 +106,19 @@ def build_pilco(
 
 
 def select_path(path: str) -> Callable[[], None]:
-    """Switch the library to one implementation of the rollout: ``torch`` (no C++ at all),
-    ``kernel`` (only the ``(n, n)`` pass in C++, the default of sessions 1-2) or ``fused`` (the
-    whole rollout as one C++ operation with a hand-derived backward). Returns a function that
-    puts the previous switches back."""
-    import safe_pilco.moments.fused_step as fused_step
-    import safe_pilco.moments.se as se
+    """Switch the library to one implementation of the rollout: ``torch`` (no C++ at all) or
+    ``fused`` (the whole rollout as one C++ operation with a hand-derived backward; required):
+    :func:`safe_pilco.settings.set_kernel`. Returns a function that puts the previous setting
+    back. (The ``kernel`` path of sessions 1-2, the composed torch step with only the ``(n, n)``
+    pass in C++, went with the per-level switches: issue 22.)"""
+    from safe_pilco import settings
 
-    saved = se.USE_FUSED, se.USE_FUSED_MOMENTS, fused_step.USE_FUSED_STEP
-    se.USE_FUSED = path in ("kernel", "fused")
-    se.USE_FUSED_MOMENTS = fused_step.USE_FUSED_STEP = path == "fused"
+    if path not in PATHS:
+        raise ValueError(f"path: expected one of {PATHS}, got {path!r}")
+    saved = settings.set_kernel("torch" if path == "torch" else "fused")
 
     def restore() -> None:
-        se.USE_FUSED, se.USE_FUSED_MOMENTS, fused_step.USE_FUSED_STEP = saved
+        settings.set_kernel(saved)
 
     return restore
 
@@ -205,9 +210,9 @@ def main() -> None:
     parser.add_argument(
         "--paths",
         nargs="+",
-        default=["torch", "kernel", "fused"],
-        choices=["torch", "kernel", "fused"],
-        help="implementations to time (default: all three)",
+        default=list(PATHS),
+        choices=list(PATHS),
+        help="implementations to time (default: both)",
     )
     parser.add_argument(
         "--isas",

@@ -6,8 +6,8 @@ pure-torch implementations, each exact in exact arithmetic, agree on a real mode
 closely than the tests' 1e-11 on benign inputs. This script takes the first propagation step of
 a problem, captures the dynamics GP's pair-sum inputs (float64) from the pure-torch path,
 evaluates the sums at ``--dps`` decimal digits with mpmath, and reports each implementation's
-relative error per output pair; it also compares the step-1 covariance of the three paths
-(``fused``, ``kernel``, ``torch``; see ``bench_propagation.py``) relative to its largest entry.
+relative error per output pair; it also compares the step-1 covariance of the two paths
+(``fused``, ``torch``; see ``bench_propagation.py``) relative to its largest entry.
 
     python benchmarks/precision.py [--run RUN_DIR] [--n 100] [--dps 40] [--out FILE]
 
@@ -44,11 +44,11 @@ def _path(path: str) -> Iterator[None]:
 
 
 def first_step_covariances(pilco) -> dict[str, object]:
-    """``S_1`` of the three paths (``fused``, ``kernel``, ``torch``)."""
+    """``S_1`` of the two paths (``fused``, ``torch``)."""
     import torch
 
     out = {}
-    for name in ("fused", "kernel", "torch"):
+    for name in ("fused", "torch"):
         with _path(name), torch.no_grad():
             out[name] = pilco.propagate(1)[1][..., 1, :, :]
     return out
@@ -171,8 +171,7 @@ def main() -> None:
     covs = first_step_covariances(pilco)
     top = float(covs["torch"].abs().max())
     diffs = {
-        f"{a}_vs_{b}": float((covs[a] - covs[b]).abs().max()) / top
-        for a, b in [("fused", "kernel"), ("fused", "torch"), ("kernel", "torch")]
+        f"{a}_vs_{b}": float((covs[a] - covs[b]).abs().max()) / top for a, b in [("fused", "torch")]
     }
     print(
         "step-1 covariance, max |difference| / max |S_1|: "

@@ -36,3 +36,9 @@ class FigureDataError(SafePilcoError):
         super().__init__(message)
         self.run_dir = run_dir
         self.missing = missing
+
+
+class KernelUnavailable(SafePilcoError, RuntimeError):
+    """The fused C++ kernel was required (:func:`safe_pilco.settings.kernel` ``"fused"``) but
+    cannot be built or loaded here; the message gives the reason (no compiler, no ``ninja``, a
+    failed build, ...). ``"auto"`` falls back to the pure-torch path instead."""

@@ -16,7 +16,7 @@ from torch import Tensor
 from ._validation import as_tensor, check_gaussian
 from .errors import NumericalError
 from .models.mgpr import MGPR, FitResult
-from .moments.fused_step import fused_propagate_step, fused_rollout
+from .moments.fused_step import controller_rollout, controller_step
 from .moments.se import SETerms, se_moment_match_factor
 from .optim import Evaluate, Evaluation, minimize_lbfgs
 from .policy.controllers import Controller, MomentFn
@@ -61,13 +61,11 @@ def propagate_step(
     hand-derived backward (:func:`~safe_pilco.moments.fused_step.fused_propagate_step`); this
     composed path is the reference it is tested against and the fallback everywhere else.
     """
-    spec = getattr(controller_moments, "se_step_spec", None)
-    if spec is not None:  # RBF network + SE GP: one fused operation where it applies
-        ctrl_terms, amplitude, kind = spec(mean)
-        fused = fused_propagate_step(mean, cov, ctrl_terms, amplitude, kind, model_terms, features)
-        if fused is not None:
-            m_next, s_next, bad = fused
-            return m_next, psd_guard(s_next) if bool(bad.any()) else s_next
+    # RBF network + SE GP: one fused operation where it applies (and the kernel setting allows)
+    fused = controller_step(controller_moments, mean, cov, model_terms, features)
+    if fused is not None:
+        m_next, s_next, bad = fused
+        return m_next, psd_guard(s_next) if bool(bad.any()) else s_next
     if features is None or features.is_identity:
         m_u, s_u, c_u = controller_moments(mean, cov)
         c_xu = torch.matmul(cov, c_u)
@@ -322,16 +320,13 @@ class PILCO:
     ) -> tuple[Tensor, Tensor] | None:
         """:meth:`propagate` as one fused operation
         (:func:`~safe_pilco.moments.fused_step.fused_rollout`) where it applies: an RBF
-        controller, an SE GP, CPU float32/float64 and the kernel built. ``None``
+        controller, an SE GP, CPU float32/float64 and the kernel setting
+        (:mod:`safe_pilco.settings`) not ``"torch"``, with the kernel built. ``None``
         otherwise, and also when a step's covariance needed :func:`psd_guard` (the per-step
         path then redoes the propagation and applies it)."""
-        spec = getattr(controller_moments, "se_step_spec", None)
-        if spec is None:
-            return None
-        ctrl_terms, amplitude, kind = spec(mean)
         try:
-            out = fused_rollout(
-                mean, cov, ctrl_terms, amplitude, kind, model_terms, steps, self.features
+            out = controller_rollout(
+                controller_moments, mean, cov, model_terms, steps, self.features
             )
         except torch.linalg.LinAlgError as exc:
             raise NumericalError(f"PILCO.propagate: {exc}") from exc

@@ -5,9 +5,16 @@ vector-Jacobian ingredients in one pass over the rows, without the ``(rows, m)``
 pure-torch path. It is compiled with :func:`torch.utils.cpp_extension.load` on first use and
 cached on disk (in torch's extensions folder, ``$TORCH_EXTENSIONS_DIR`` or
 ``~/.cache/torch_extensions``, or under ``$SAFE_PILCO_BUILD_DIR`` when set), so later processes
-only import it. Where it cannot be built (no C++ compiler, no ``ninja``, a failed build) or
-``SAFE_PILCO_NO_FUSED=1`` is set, :func:`load_fused` returns ``None`` and the library uses the
-pure-torch path (a warning with the reason is logged once).
+only import it. Where it cannot be built (no C++ compiler, no ``ninja``, a failed build) or the
+kernel setting is ``"torch"`` (:mod:`safe_pilco.settings`, e.g. ``SAFE_PILCO_NO_FUSED=1``),
+:func:`load_fused` returns ``None`` and the library uses the pure-torch path (a warning with the
+reason is logged once when it cannot be built; the setting ``"fused"`` raises
+:class:`~safe_pilco.errors.KernelUnavailable` instead).
+
+The kernel's parallel regions run as ``torch.get_num_threads()`` virtual threads on a team of
+torch's OpenMP threads sized to the cores other processes leave free (``_team.cpp``; see
+:func:`parallel_backend`): bit for bit the results of the full team, without its stalls on a
+busy machine.
 
 Several processes may need the kernel at once (a sweep, tests next to an experiment), and a
 build can be killed. The first-use build is therefore made safe as follows (see
@@ -35,6 +42,7 @@ kernel is reported unavailable.
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import importlib.util
 import json
@@ -57,6 +65,9 @@ from typing import TypeVar
 import torch
 from torch import Tensor
 
+from .. import settings as _settings
+from ..errors import KernelUnavailable
+
 __all__ = [
     "build_seconds",
     "call_op",
@@ -65,19 +76,38 @@ __all__ = [
     "fused_available",
     "kernel_isa",
     "load_fused",
+    "parallel_backend",
     "set_kernel_isa",
+    "set_parallel_backend",
+    "set_team_threads",
     "supports",
+    "team_stats",
     "unavailable_reason",
 ]
 
-#: Environment variable that disables the fused kernel when set to ``1`` (or ``true``/``yes``).
-ENV_DISABLE = "SAFE_PILCO_NO_FUSED"
+#: Environment variable that disables the fused kernel when set to ``1`` (or ``true``/``yes``):
+#: the kernel setting's older switch (:data:`safe_pilco.settings.ENV_NO_FUSED`).
+ENV_DISABLE = _settings.ENV_NO_FUSED
 #: Environment variable naming the folder the kernel is built in (a subfolder per build flavour).
 ENV_BUILD_DIR = "SAFE_PILCO_BUILD_DIR"
 
 _SOURCE = Path(__file__).with_name("_fused.cpp")
-#: All sources of the extension (``_fused.cpp`` holds the Python bindings).
-_SOURCES = (_SOURCE, Path(__file__).with_name("_se_moments.cpp"))
+#: All sources of the extension (``_fused.cpp`` holds the Python bindings; ``_team.cpp`` runs
+#: its OpenMP regions, controlled through ``ctypes``: see :func:`_team`).
+_SOURCES = (
+    _SOURCE,
+    Path(__file__).with_name("_se_moments.cpp"),
+    Path(__file__).with_name("_team.cpp"),
+)
+#: The OpenMP entry points of the extension's own code that the link redirects to ``_team.cpp``
+#: (``--wrap``): ``#pragma omp parallel``, the thread number and count inside, and
+#: ``at::in_parallel_region()``.
+_WRAPPED = (
+    "GOMP_parallel",
+    "omp_get_num_threads",
+    "omp_get_thread_num",
+    "_ZN2at18in_parallel_regionEv",
+)
 #: Headers the sources include (hashed into the build's name with them).
 _HEADERS = (Path(__file__).with_name("_fused_rows.h"), Path(__file__).with_name("_scratch.h"))
 #: Environment variable choosing the row pass's instruction set at load: ``auto`` (the default:
@@ -116,6 +146,15 @@ def _openmp_flags() -> list[str]:
     return []
 
 
+def link_flags() -> list[str]:
+    """Linker flags of the kernel: with OpenMP (see :func:`_openmp_flags`) ``-fopenmp`` and one
+    ``-Wl,--wrap=SYMBOL`` per entry of ``_WRAPPED``, so that the parallel regions of the
+    extension's own ``at::parallel_for`` go through ``_team.cpp`` (virtual threads on a team
+    sized to the free cores); torch's own regions are untouched."""
+    openmp = _openmp_flags()
+    return [*openmp, *(f"-Wl,--wrap={symbol}" for symbol in _WRAPPED)] if openmp else []
+
+
 def compile_flags() -> list[str]:
     """Compiler flags of the kernel.
 
@@ -145,7 +184,7 @@ def _extension_name(flags: list[str]) -> str:
     only reused for the same of each. torch's builder rebuilds in place whenever the source path
     or include folders differ, so two checkouts or venvs sharing one name would rebuild in turn."""
     key = " ".join(
-        [*flags, torch.__version__, sys.version, str(_SOURCE.resolve()), sys.prefix]
+        [*flags, *link_flags(), torch.__version__, sys.version, str(_SOURCE.resolve()), sys.prefix]
     ).encode()
     digest = hashlib.sha256(
         b"".join(p.read_bytes() for p in (*_SOURCES, *_HEADERS)) + key
@@ -155,7 +194,8 @@ def _extension_name(flags: list[str]) -> str:
 
 
 def _disabled() -> bool:
-    return os.environ.get(ENV_DISABLE, "").strip().lower() in ("1", "true", "yes", "on")
+    """Whether the kernel setting here is ``"torch"`` (:func:`safe_pilco.settings.kernel`)."""
+    return _settings.kernel() == "torch"
 
 
 def _ninja_dir() -> str | None:
@@ -480,7 +520,7 @@ def _build_and_load(
 def _build() -> ModuleType:
     flags = compile_flags()
     _, build_dir = _build_target(flags)
-    return _build_and_load(build_dir, list(_SOURCES), flags, _openmp_flags(), _announce.get())
+    return _build_and_load(build_dir, list(_SOURCES), flags, link_flags(), _announce.get())
 
 
 def _apply_isa_request(module: ModuleType) -> None:
@@ -495,39 +535,50 @@ def _apply_isa_request(module: ModuleType) -> None:
         _log.warning("%s=%s ignored (%s); using 'auto'", ENV_ISA, request, str(exc).splitlines()[0])
 
 
+def _start_sampling(module: ModuleType) -> None:
+    """Take the first sample of the free cores (``_team.cpp``), so that the first regions of
+    the kernel already have an estimate; a library without the controls is left alone."""
+    try:
+        sample = ctypes.CDLL(str(module.__file__)).safe_pilco_team_free_cores
+        sample.restype = ctypes.c_double
+        sample()
+    except (OSError, AttributeError, TypeError) as exc:  # never break loading for it
+        _log.debug("no free-core sampling: %s", exc)
+
+
 def load_fused() -> ModuleType | None:
     """The compiled kernel module (built on the first call, then cached), or ``None``.
 
-    ``None`` when ``SAFE_PILCO_NO_FUSED=1``, when no C++ compiler or ``ninja`` is found, or when
-    the build or import fails; the reason is logged once (see :func:`unavailable_reason`). The
-    outcome is decided once per process.
+    ``None`` where the kernel setting is ``"torch"`` (:mod:`safe_pilco.settings`; e.g.
+    ``SAFE_PILCO_NO_FUSED=1``: asked on every call, nothing is built or loaded then), when no
+    C++ compiler or ``ninja`` is found, or when the build or import fails; the reason is logged
+    once (see :func:`unavailable_reason`). Whether it can be built is decided once per process.
     """
     global _loaded, _module, _reason, _build_seconds
+    if _disabled():  # asked again each time: the setting may change
+        return None
     if _loaded:
         return _module
     with _lock:
         if _loaded:
             return _module
-        if _disabled():
-            _reason = f"disabled by {ENV_DISABLE}"
-            _log.info("safe_pilco fused kernel %s; using the pure-torch path", _reason)
-        else:
-            _reason = _missing_tool()
-            if _reason is None:
-                _log.info("loading the fused CPU kernel (built on first use: about two minutes)")
-                start = time.perf_counter()
-                try:
-                    _module = _build()
-                except Exception as exc:  # a failed build must never break the library
-                    _reason = f"build failed: {type(exc).__name__}: {exc}"
-                _build_seconds = time.perf_counter() - start
-                if _module is not None:
-                    _apply_isa_request(_module)
-            if _module is None:
-                _log.warning(
-                    "safe_pilco fused CPU kernel unavailable (%s); using the pure-torch path",
-                    _reason,
-                )
+        _reason = _missing_tool()
+        if _reason is None:
+            _log.info("loading the fused CPU kernel (built on first use: about two minutes)")
+            start = time.perf_counter()
+            try:
+                _module = _build()
+            except Exception as exc:  # a failed build must never break the library
+                _reason = f"build failed: {type(exc).__name__}: {exc}"
+            _build_seconds = time.perf_counter() - start
+            if _module is not None:
+                _apply_isa_request(_module)
+                _start_sampling(_module)
+        if _module is None:
+            _log.warning(
+                "safe_pilco fused CPU kernel unavailable (%s); using the pure-torch path",
+                _reason,
+            )
         _loaded = True
         return _module
 
@@ -551,11 +602,98 @@ def set_kernel_isa(request: str) -> str:
         raise ValueError(f"request: expected 'auto', 'default' or 'avx512', got {request!r}")
     module = load_fused()
     if module is None:
-        raise RuntimeError(f"fused kernel unavailable: {_reason}")
+        raise KernelUnavailable(f"fused kernel unavailable: {unavailable_reason()}")
     try:
         return str(module.set_kernel_isa(request))
     except RuntimeError as exc:
         raise ValueError(str(exc).splitlines()[0]) from None
+
+
+_team_lib: ctypes.CDLL | None = None
+
+
+def _team() -> ctypes.CDLL:
+    """The controls of the kernel's OpenMP regions (``_team.cpp``: C functions of the loaded
+    library, through :mod:`ctypes`); :class:`~safe_pilco.errors.KernelUnavailable` where the
+    kernel is unavailable."""
+    global _team_lib
+    module = load_fused()
+    if module is None:
+        raise KernelUnavailable(f"fused kernel unavailable: {unavailable_reason()}")
+    if _team_lib is None:
+        lib = ctypes.CDLL(str(module.__file__))  # the loaded library: the same handle
+        for name, res, args in (
+            ("safe_pilco_team_wrapped", ctypes.c_int, []),
+            ("safe_pilco_team_backend", ctypes.c_int, []),
+            ("safe_pilco_team_set_backend", None, [ctypes.c_int]),
+            ("safe_pilco_team_fixed", ctypes.c_int, []),
+            ("safe_pilco_team_set_fixed", None, [ctypes.c_int]),
+            ("safe_pilco_team_free_cores", ctypes.c_double, []),
+            ("safe_pilco_team_last", ctypes.c_int, []),
+            ("safe_pilco_team_regions", ctypes.c_int64, [ctypes.c_int]),
+        ):
+            fn = getattr(lib, name)
+            fn.restype, fn.argtypes = res, args
+        _team_lib = lib
+    return _team_lib
+
+
+def parallel_backend() -> str | None:
+    """How the parallel regions of the kernel's ``at::parallel_for`` run: ``"adaptive"`` (the
+    default: as ``torch.get_num_threads()`` virtual threads claimed by a team of torch's OpenMP
+    threads sized to the cores other processes leave free, down to the calling thread alone; see
+    ``_team.cpp``), ``"openmp"`` (libgomp's team of ``torch.get_num_threads()``, as torch's own
+    operations: the behaviour before issue 26) or ``"serial"`` (a build without OpenMP, whose
+    ``at::parallel_for`` is torch's own); ``None`` when the kernel is unavailable."""
+    if load_fused() is None:
+        return None
+    lib = _team()
+    if not lib.safe_pilco_team_wrapped():
+        return "serial"
+    return "openmp" if lib.safe_pilco_team_backend() else "adaptive"
+
+
+def set_parallel_backend(name: str) -> str:
+    """Choose how the kernel's parallel regions run (see :func:`parallel_backend`); returns the
+    backend now in use. Both give the same results bit for bit (each region's work is split
+    among its ``torch.get_num_threads()`` thread numbers alike, whoever runs them); ``"openmp"``
+    is for comparisons (``benchmarks/bench_threads.py``): every region waits for all its threads,
+    which stalls it where another process takes a core."""
+    if name not in ("adaptive", "openmp"):
+        raise ValueError(f"name: expected 'adaptive' or 'openmp', got {name!r}")
+    lib = _team()
+    if lib.safe_pilco_team_wrapped():
+        lib.safe_pilco_team_set_backend(0 if name == "adaptive" else 1)
+    return str(parallel_backend())
+
+
+def set_team_threads(threads: int | None) -> int | None:
+    """Fix the real team of the kernel's regions under ``"adaptive"`` at ``threads`` (at most
+    the region's virtual threads; for measurements and tests), or ``None``: sized to the free
+    cores again (the default). Returns the previous value. Results do not depend on it."""
+    if threads is not None and (
+        isinstance(threads, bool) or int(threads) != threads or threads < 1
+    ):
+        raise ValueError(f"threads: expected an integer >= 1 or None, got {threads!r}")
+    lib = _team()
+    before = int(lib.safe_pilco_team_fixed())
+    lib.safe_pilco_team_set_fixed(0 if threads is None else int(threads))
+    return before or None
+
+
+def team_stats() -> dict[str, float | int | None]:
+    """The kernel's regions so far: ``team_regions`` (run by a team of 2+ threads),
+    ``serial_regions`` (regions of 2+ virtual threads the calling thread ran alone, the cores
+    being busy), ``last_team`` (the team of the last such region) and ``free_cores`` (the cores
+    the other processes left free over the last window of 0.1 s; ``None`` where unknown)."""
+    lib = _team()
+    free = float(lib.safe_pilco_team_free_cores())
+    return {
+        "team_regions": int(lib.safe_pilco_team_regions(0)),
+        "serial_regions": int(lib.safe_pilco_team_regions(1)),
+        "last_team": int(lib.safe_pilco_team_last()),
+        "free_cores": None if free < 0 else free,
+    }
 
 
 def pool_bytes() -> int:
@@ -622,7 +760,11 @@ def fused_available() -> bool:
 
 
 def unavailable_reason() -> str | None:
-    """Why :func:`load_fused` returned ``None`` (``None`` if it is loaded or not yet tried)."""
+    """Why :func:`load_fused` returns ``None`` (``None`` if it is loaded or not yet tried):
+    ``disabled by <where the setting 'torch' comes from>`` (e.g. ``disabled by
+    SAFE_PILCO_NO_FUSED``), or why it could not be built or loaded."""
+    if _disabled():
+        return f"disabled by {_settings.kernel_source()}"
     return _reason
 
 
@@ -682,7 +824,7 @@ def exp_bilinear_forward(
         )
     module = load_fused()
     if module is None:
-        raise RuntimeError(f"fused kernel unavailable: {_reason}")
+        raise KernelUnavailable(f"fused kernel unavailable: {unavailable_reason()}")
     empty = U.new_empty(0)
     y, jac_u, jac_v, col_sum, jac_ba, q_t_beta_a = module.exp_bilinear_forward(
         U.contiguous(),
@@ -718,7 +860,7 @@ def call_op(name: str, *args: object) -> object:
     """
     module = load_fused()
     if module is None:
-        raise RuntimeError(f"fused kernel unavailable: {_reason}")
+        raise KernelUnavailable(f"fused kernel unavailable: {unavailable_reason()}")
     try:
         return getattr(module, name)(*args)
     except RuntimeError as exc:

@@ -13,18 +13,25 @@ operations forward and as many backward); this is one autograd node for the whol
 
 The composed path stays the reference (tests compare values and gradients) and the fallback:
 :func:`fused_propagate_step` returns ``None`` wherever the fused operation does not apply (not
-CPU float32/float64, the kernel cannot be built, :data:`USE_FUSED_STEP` or
-:data:`safe_pilco.moments.se.USE_FUSED` is ``False``, a differentiable or batched ``inv_k``, a
-batched GP, inputs that do not match the features).
+an RBF controller, not CPU float32/float64, a differentiable or batched ``inv_k``, a batched GP,
+inputs that do not match the features) or the kernel setting says not to
+(:func:`safe_pilco.settings.use_fused`, read once per call in :func:`_flatten`: ``"torch"``, or
+``"auto"`` where the kernel cannot be built; ``"fused"`` then raises
+:class:`~safe_pilco.errors.KernelUnavailable`). :func:`controller_rollout` and
+:func:`controller_step` take the controller's prepared moment matcher and find out whether it is
+an RBF network (:func:`step_spec`): the entry points of ``PILCO.propagate`` and
+``propagate_step``.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
 
+from .. import settings as _settings
 from . import fused as _fused
 from . import se as _se
 from .se import SETerms
@@ -32,11 +39,51 @@ from .se import SETerms
 if TYPE_CHECKING:
     from ..policy.features import StateFeatures
 
-#: Use the fused step and rollout where they apply (and :data:`safe_pilco.moments.se.USE_FUSED` is
-#: set); ``False`` forces the composed path.
-USE_FUSED_STEP = True
-
 _SQUASH_CODES = {None: 0, "sin": 1, "sat": 2}
+
+#: ``spec(mean) -> (controller_terms, amplitude, squash)``: an RBF network's moment matcher as
+#: the fused operation reads it (the ``se_step_spec`` its :meth:`moment_matcher` carries).
+StepSpec = Callable[[Tensor], tuple[SETerms, Tensor | None, str | None]]
+
+
+def step_spec(controller_moments: object) -> StepSpec | None:
+    """The fused operation's view of a controller's prepared moment matcher (the one place that
+    reads its ``se_step_spec`` attribute, set by the RBF controller and kept by the saturating
+    wrapper); ``None`` for a controller the operation does not cover."""
+    return getattr(controller_moments, "se_step_spec", None)
+
+
+def controller_rollout(
+    controller_moments: object,
+    mean: Tensor,
+    cov: Tensor,
+    model_terms: SETerms,
+    horizon: int,
+    features: StateFeatures | None = None,
+) -> tuple[Tensor, Tensor, Tensor] | None:
+    """:func:`fused_rollout` of the controller whose prepared moment matcher is
+    ``controller_moments``; ``None`` where the operation does not apply or is not to run."""
+    spec = step_spec(controller_moments)
+    if spec is None:
+        return None
+    ctrl_terms, amplitude, kind = spec(mean)
+    return fused_rollout(mean, cov, ctrl_terms, amplitude, kind, model_terms, horizon, features)
+
+
+def controller_step(
+    controller_moments: object,
+    mean: Tensor,
+    cov: Tensor,
+    model_terms: SETerms,
+    features: StateFeatures | None = None,
+) -> tuple[Tensor, Tensor, Tensor] | None:
+    """:func:`fused_propagate_step` of the controller whose prepared moment matcher is
+    ``controller_moments``; ``None`` where the operation does not apply or is not to run."""
+    spec = step_spec(controller_moments)
+    if spec is None:
+        return None
+    ctrl_terms, amplitude, kind = spec(mean)
+    return fused_propagate_step(mean, cov, ctrl_terms, amplitude, kind, model_terms, features)
 
 
 def _flatten(
@@ -50,8 +97,8 @@ def _flatten(
 ) -> tuple[tuple[int, ...], list[Tensor | None], tuple[list[int], list[int], list[int]]] | None:
     """The operation's tensor arguments (batch flattened to ``L``), the batch shape and the
     features ``(angle_dims, policy_dims, model_dims)`` (empty lists: the state itself), or
-    ``None``."""
-    if not (USE_FUSED_STEP and _se.USE_FUSED) or squash not in _SQUASH_CODES:
+    ``None`` where the operation does not apply or the kernel setting says not to run it."""
+    if squash not in _SQUASH_CODES:
         return None
     c, g = controller_terms, model_terms
     if c.inv_k is not None or (
@@ -77,11 +124,9 @@ def _flatten(
             list(features.model_dims or ()),
         )
         n_pol, n_mod = len(dims[1]), len(dims[2])
-    if (
-        g.inputs.shape[-1] != n_mod + F
-        or c.inputs.shape[-1] != n_pol
-        or not _fused.fused_available()
-    ):
+    if g.inputs.shape[-1] != n_mod + F or c.inputs.shape[-1] != n_pol:
+        return None
+    if not _settings.use_fused():  # the dispatch point of the step and the rollout
         return None
     lead, flat = _se.flatten_batch(mean, cov, c)
     model = (g.inputs[None], g.inv_lengthscales[None], g.log_signal_variance[None], g.beta[None])

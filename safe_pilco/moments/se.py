@@ -36,19 +36,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from .. import settings as _settings
 from . import fused as _fused
-
-#: Use the fused C++ CPU operations (:mod:`safe_pilco.moments.fused`) on CPU tensors where they can
-#: be built: the ``(n, n)`` pass of :func:`exp_bilinear_sum`, the whole of
-#: :func:`se_moment_match_factor` (:data:`USE_FUSED_MOMENTS`) and the whole PILCO step and rollout
-#: (:data:`safe_pilco.moments.fused_step.USE_FUSED_STEP`). ``False`` forces the pure-torch path
-#: everywhere (the reference).
-USE_FUSED = True
-
-#: Use the fused C++ CPU operation for the whole of :func:`se_moment_match_factor` (forward and
-#: hand-derived backward, :class:`_SEMoments`) where it applies; ``False`` keeps the composed
-#: torch path (whose ``(n, n)`` pass still follows :data:`USE_FUSED`).
-USE_FUSED_MOMENTS = True
 
 #: Upper bound on the bytes of one ``(..., P, rows, n)`` block of ``Q`` in :class:`_ExpBilinearSum`.
 BLOCK_BYTES = 8 * 2**20
@@ -68,15 +57,15 @@ class _ExpBilinearSum(torch.autograd.Function):
     Because ``y_p`` is a scalar, all these are accumulated in the forward pass, block by block of
     rows (each only when its input requires a gradient), and merely scaled in the backward pass:
     the exponentials are evaluated once. ``M`` is a constant (no gradient). On CPU the pass is
-    done by the fused C++ kernel when :data:`USE_FUSED` and it is available, else by
-    :func:`_exp_bilinear_forward_torch`.
+    done by the fused C++ kernel where :func:`safe_pilco.settings.use_fused` says so (the
+    setting ``"auto"`` or ``"fused"``), else by :func:`_exp_bilinear_forward_torch`.
     """
 
     @staticmethod
     def forward(ctx, U, V, s, beta_a, beta_b, M):  # type: ignore[override]
         need_u, need_v, need_s, need_ba, need_bb, _ = ctx.needs_input_grad
         needs = (need_u, need_v, need_s, need_ba, need_bb)
-        if USE_FUSED and _fused.supports(U, V, s, beta_a, beta_b, M) and _fused.fused_available():
+        if _fused.supports(U, V, s, beta_a, beta_b, M) and _settings.use_fused():
             out = _fused.exp_bilinear_forward(U, V, s, beta_a, beta_b, M, *needs)
         else:
             out = _exp_bilinear_forward_torch(U, V, s, beta_a, beta_b, M, *needs)
@@ -383,10 +372,9 @@ def se_moment_match_factor(
            only needs the gradient of ``U`` and of ``s`` (column sums), not of ``V``.
         3. ``Cov[f_a, f_b] = y_ab (+ σ²_a if a = b and latent) - μ_a μ_b``, mirrored to ``(D, D)``.
     """
-    if USE_FUSED and USE_FUSED_MOMENTS:
-        fused_out = _fused_se_moments(mean, cov, terms)
-        if fused_out is not None:
-            return fused_out
+    fused_out = _fused_se_moments(mean, cov, terms)  # by the setting (safe_pilco.settings)
+    if fused_out is not None:
+        return fused_out
     X = terms.inputs
     inv_ell = terms.inv_lengthscales
     c = terms.pairs
@@ -550,7 +538,9 @@ def _fused_se_moments(
     mean: Tensor, cov: Tensor, terms: SETerms
 ) -> tuple[Tensor, Tensor, Tensor] | None:
     """:func:`se_moment_match_factor` by :class:`_SEMoments`, or ``None`` where it does not apply
-    (not CPU float32/float64, a differentiable or batched ``inv_k``, no kernel)."""
+    (not CPU float32/float64, a differentiable or batched ``inv_k``) or the kernel setting says
+    not to (:func:`safe_pilco.settings.use_fused`: ``"torch"``, or ``"auto"`` without a kernel;
+    ``"fused"`` without one raises :class:`~safe_pilco.errors.KernelUnavailable`)."""
     X, inv_ell, log_sf2, beta, inv_k = (
         terms.inputs,
         terms.inv_lengthscales,
@@ -562,7 +552,7 @@ def _fused_se_moments(
         return None
     if inv_k is not None and (inv_k.requires_grad or inv_k.dim() != 3):
         return None
-    if not _fused.fused_available():
+    if not _settings.use_fused():
         return None
     lead, args = flatten_batch(mean, cov, terms)
     E, D = mean.shape[-1], inv_ell.shape[-2]

@@ -12,13 +12,14 @@ import subprocess
 import sys
 import textwrap
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager
 from types import ModuleType
 
 import pytest
 import torch
 
 import safe_pilco.moments.se as se
+from safe_pilco import settings
 from safe_pilco.moments import fused
 from safe_pilco.moments.se import SETerms, exp_bilinear_sum, se_moment_match
 
@@ -59,15 +60,10 @@ def row_isa(request, kernel) -> Iterator[str]:
         fused.set_kernel_isa("auto")
 
 
-@contextmanager
-def _path(use_fused: bool) -> Iterator[None]:
-    """Force the fused (``True``) or pure-torch (``False``) path of ``exp_bilinear_sum``."""
-    before = se.USE_FUSED
-    se.USE_FUSED = use_fused
-    try:
-        yield
-    finally:
-        se.USE_FUSED = before
+def _path(use_fused: bool) -> AbstractContextManager[str]:
+    """The fused path of ``exp_bilinear_sum`` where the kernel is available (``True``: the
+    setting ``"auto"``) or the pure-torch one (``False``: ``"torch"``)."""
+    return settings.kernel("auto" if use_fused else "torch")
 
 
 @contextmanager

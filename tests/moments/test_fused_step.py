@@ -6,7 +6,7 @@
   :func:`~safe_pilco.moments.fused_step.fused_rollout` (a whole PILCO step / rollout, on the
   state itself or through sine/cosine state features).
 
-The reference is the composed torch path with autograd (``se.USE_FUSED = False``); values and
+The reference is the composed torch path with autograd (``settings.kernel("torch")``); values and
 gradients must agree to rounding (float64) and ``gradcheck`` must pass on the fused operations
 alone. Skipped, with the reason, only where the kernel cannot be built.
 """
@@ -14,14 +14,21 @@ alone. Skipped, with the reason, only where the kernel cannot be built.
 from __future__ import annotations
 
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager
 
 import pytest
 import torch
 
 import safe_pilco.moments.fused_step as fused_step
-import safe_pilco.moments.se as se
-from safe_pilco import MGPR, PILCO, NumericalError, RBFController, SaturatingCost, propagate_step
+from safe_pilco import (
+    MGPR,
+    PILCO,
+    NumericalError,
+    RBFController,
+    SaturatingCost,
+    propagate_step,
+    settings,
+)
 from safe_pilco.moments.se import SETerms, se_moment_match_factor
 from safe_pilco.policy.features import StateFeatures
 
@@ -35,18 +42,12 @@ def kernel(fused_kernel):
     return fused_kernel
 
 
-@contextmanager
-def _mode(mode: str) -> Iterator[None]:
-    """``torch``: no C++; ``kernel``: only the (n, n) pass; ``moments``: whole SE moment matching;
-    ``fused``: everything (the default)."""
-    before = (se.USE_FUSED, se.USE_FUSED_MOMENTS, fused_step.USE_FUSED_STEP)
-    se.USE_FUSED = mode != "torch"
-    se.USE_FUSED_MOMENTS = mode in ("moments", "fused")
-    fused_step.USE_FUSED_STEP = mode == "fused"
-    try:
-        yield
-    finally:
-        se.USE_FUSED, se.USE_FUSED_MOMENTS, fused_step.USE_FUSED_STEP = before
+def _mode(mode: str) -> AbstractContextManager[str]:
+    """``torch``: no C++ (the reference); ``fused``: the fused operation of whatever is called
+    (the whole SE moment matching for ``se_moment_match_factor``, the whole step or rollout for
+    ``propagate_step`` and ``PILCO.propagate``), required (``KernelUnavailable`` otherwise)."""
+    assert mode in ("torch", "fused"), mode
+    return settings.kernel(mode)
 
 
 @contextmanager
@@ -125,7 +126,7 @@ def test_se_moments_match_the_composed_torch_path(case):
         "d log_sf2",
         "d beta",
     ]
-    for name, got, want in zip(names, run("moments"), run("torch"), strict=True):
+    for name, got, want in zip(names, run("fused"), run("torch"), strict=True):
         _close(got, want, name)
 
 
@@ -154,7 +155,7 @@ def test_se_moments_with_threads_match_the_composed_torch_path(threads):
         return [o.detach() for o in outs] + list(grads)
 
     for name, got, want in zip(
-        ["mean_f", "cov_f", "factor", "d mean", "d cov"], run("moments"), run("torch"), strict=True
+        ["mean_f", "cov_f", "factor", "d mean", "d cov"], run("fused"), run("torch"), strict=True
     ):
         _close(got, want, name)
 
@@ -164,7 +165,7 @@ def test_se_moments_gradcheck():
 
     def fn(m, S, X, inv_ell, log_sf2, beta):
         S = 0.5 * (S + S.transpose(-1, -2))  # the operation reads a symmetric covariance
-        with _mode("moments"):
+        with _mode("fused"):
             return se_moment_match_factor(m, S, SETerms(X, inv_ell, log_sf2, beta, inv_k))
 
     inputs = [t.clone().requires_grad_() for t in (mean, cov, *terms)]
@@ -173,7 +174,7 @@ def test_se_moments_gradcheck():
 
 def test_se_moments_float32_matches_float64():
     terms, inv_k, mean, cov = _se_inputs(40, 5, 4, (), (2,), True, seed=4)
-    with _mode("moments"):
+    with _mode("fused"):
         want = se_moment_match_factor(mean, cov, SETerms(*terms, inv_k))
         f32 = [t.float() for t in terms]
         got = se_moment_match_factor(mean.float(), cov.float(), SETerms(*f32, inv_k.float()))
@@ -185,7 +186,7 @@ def test_se_moments_float32_matches_float64():
 def test_se_moments_non_positive_definite_input_raises_linalg_error():
     terms, inv_k, mean, cov = _se_inputs(6, 3, 2)
     bad = cov - 5.0 * torch.eye(3, dtype=DT)  # B = Λ^-½ S Λ^-½ + I is then indefinite
-    with _mode("moments"), pytest.raises(torch.linalg.LinAlgError, match="cholesky failed"):
+    with _mode("fused"), pytest.raises(torch.linalg.LinAlgError, match="cholesky failed"):
         se_moment_match_factor(mean, bad, SETerms(*terms, inv_k))
 
 
@@ -193,7 +194,7 @@ def test_se_moments_falls_back_where_it_does_not_apply():
     """A differentiable inv_k is not supported by the fused operation: the composed path runs
     (and refuses it, as it always did)."""
     terms, inv_k, mean, cov = _se_inputs(6, 3, 2)
-    with _mode("moments"), pytest.raises(ValueError, match="M: exp_bilinear_sum treats M"):
+    with _mode("fused"), pytest.raises(ValueError, match="M: exp_bilinear_sum treats M"):
         se_moment_match_factor(mean, cov, SETerms(*terms, inv_k.requires_grad_()))
 
 
@@ -425,13 +426,13 @@ def test_rollout_falls_back_to_the_guarded_per_step_path_when_a_step_needs_psd_g
     pilco, _ = _problem()
     with _mode("torch"):
         want = pilco.propagate()
-    real = fused_step.fused_rollout
+    real = fused_step.controller_rollout
 
     def flagged(*args, **kwargs):
         means, covs, bad = real(*args, **kwargs)
         return means, covs, torch.ones_like(bad)
 
-    monkeypatch.setattr("safe_pilco.pilco.fused_rollout", flagged)
+    monkeypatch.setattr("safe_pilco.pilco.controller_rollout", flagged)
     got = pilco.propagate()
     for g, w in zip(got, want, strict=True):
         _close(g, w, "per-step result")

@@ -49,9 +49,9 @@ SAFE = re.compile(r"^[A-Za-z0-9_+][A-Za-z0-9._+-]*$")
 @given(st.text(max_size=80))
 def test_safe_name_is_a_plain_component(text: str) -> None:
     name = safe_name(text)
-    assert SAFE.match(name), name
+    assert SAFE.fullmatch(name), name
     assert len(name) <= 60 + 9
-    if SAFE.match(text) and len(text) <= 60:
+    if SAFE.fullmatch(text) and len(text) <= 60:  # fullmatch: `$` alone accepts a trailing newline
         assert name == text  # clean values stay readable
 
 
