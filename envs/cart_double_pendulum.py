@@ -58,6 +58,18 @@ class CartDoublePendulumEnv(ODEEnv):
 
     Reward: ``-(1 - exp(-d^2 / (2 * 0.5^2)))`` with ``d`` the distance [m] of the tip of link 2
     from the upright target ``(0, l1 + l2)`` (``reward_width`` = 0.5 m).
+
+    Example:
+        >>> import numpy as np
+        >>> env = CartDoublePendulumEnv()
+        >>> state, info = env.reset(seed=0)
+        >>> state.shape, state.dtype, env.action_space.shape
+        ((6,), dtype('float64'), (1,))
+        >>> state, reward, terminated, truncated, info = env.step(np.zeros(1))
+        >>> state.shape, isinstance(reward, float), terminated, truncated
+        ((6,), True, False, False)
+        >>> bool(np.allclose(info["applied_action"], 0.0))
+        True
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 20}

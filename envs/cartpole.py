@@ -55,6 +55,18 @@ class CartPoleSwingUpEnv(ODEEnv):
     Constraints: with ``x_limit`` [m] set, ``info["constraint_values"] = [x - x_limit,
     -x_limit - x]`` (``<= 0`` safe) and ``info["violation"]``; without it these keys are absent.
     ``terminate_on_violation=True`` ends the episode at the first violation.
+
+    Example:
+        >>> import numpy as np
+        >>> env = CartPoleSwingUpEnv()
+        >>> state, info = env.reset(seed=0)
+        >>> state.shape, state.dtype, env.action_space.shape
+        ((4,), dtype('float64'), (1,))
+        >>> state, reward, terminated, truncated, info = env.step(np.zeros(1))
+        >>> state.shape, isinstance(reward, float), terminated, truncated
+        ((4,), True, False, False)
+        >>> bool(np.allclose(info["applied_action"], 0.0))
+        True
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 10}

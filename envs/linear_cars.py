@@ -41,6 +41,18 @@ class LinearCarsEnv(LinearEnv):
 
     Constraint: one value, ``g = min(1 - |x1|, 1 - |x2|)`` [m]; ``g > 0`` exactly when both cars
     are strictly inside the crossing (``info["violation"]``).
+
+    Example:
+        >>> import numpy as np
+        >>> env = LinearCarsEnv()
+        >>> state, info = env.reset(seed=0)
+        >>> state.shape, state.dtype, env.action_space.shape
+        ((4,), dtype('float64'), (1,))
+        >>> state, reward, terminated, truncated, info = env.step(np.zeros(1))
+        >>> state.shape, isinstance(reward, float), terminated, truncated
+        ((4,), True, False, False)
+        >>> bool(np.allclose(info["applied_action"], 0.0))
+        True
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 2}

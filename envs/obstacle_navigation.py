@@ -44,6 +44,18 @@ class ObstacleNavigationEnv(LinearEnv):
 
     Constraints: one per obstacle, the signed distance into the obstacle
     ``g_k = r_k - |p - c_k|`` [m] (``> 0`` strictly inside obstacle ``k``, ``<= 0`` safe).
+
+    Example:
+        >>> import numpy as np
+        >>> env = ObstacleNavigationEnv()
+        >>> state, info = env.reset(seed=0)
+        >>> state.shape, state.dtype, env.action_space.shape
+        ((4,), dtype('float64'), (2,))
+        >>> state, reward, terminated, truncated, info = env.step(np.zeros(2))
+        >>> state.shape, isinstance(reward, float), terminated, truncated
+        ((4,), True, False, False)
+        >>> bool(np.allclose(info["applied_action"], 0.0))
+        True
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 5}

@@ -44,6 +44,18 @@ class PendulumSwingUpEnv(ODEEnv):
     Reward: ``-(1 - exp(-d^2 / (2 * 0.5^2)))`` with ``d`` the distance [m] of the tip from the
     upright position ``(0, l)``: ``d^2 = l^2 sin^2(theta) + l^2 (1 + cos(theta))^2``
     (``reward_width`` = 0.5 m).
+
+    Example:
+        >>> import numpy as np
+        >>> env = PendulumSwingUpEnv()
+        >>> state, info = env.reset(seed=0)
+        >>> state.shape, state.dtype, env.action_space.shape
+        ((2,), dtype('float64'), (1,))
+        >>> state, reward, terminated, truncated, info = env.step(np.zeros(1))
+        >>> state.shape, isinstance(reward, float), terminated, truncated
+        ((2,), True, False, False)
+        >>> bool(np.allclose(info["applied_action"], 0.0))
+        True
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 10}

@@ -111,6 +111,18 @@ class UnicycleEnv(ODEEnv):
     centre from the point ``rw + r`` straight above the contact point (where it is when wheel and
     frame are upright); ``reward_width`` = 1 m as PILCO's unicycle cost width. A fallen state
     gets -1.
+
+    Example:
+        >>> import numpy as np
+        >>> env = UnicycleEnv()
+        >>> state, info = env.reset(seed=0)
+        >>> state.shape, state.dtype, env.action_space.shape
+        ((12,), dtype('float64'), (2,))
+        >>> state, reward, terminated, truncated, info = env.step(np.zeros(2))
+        >>> state.shape, isinstance(reward, float), terminated, truncated
+        ((12,), True, False, False)
+        >>> bool(np.allclose(info["applied_action"], 0.0))
+        True
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 7}

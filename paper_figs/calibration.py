@@ -3,8 +3,9 @@
     python paper_figs/calibration.py RUN_DIR... [--out DIR]
         [--stem NAME] [--format png pdf] [--dpi 150]
 
-Draws :func:`safe_pilco.plotting.risk_calibration` pooled over all the runs given (run directories,
-or folders of them) into ``--out/NAME_calibration.FORMAT``, NAME the first run's configuration. The
+Draws :func:`safe_pilco.plotting.risk_calibration` pooled over the seeds of each group of the runs
+given (run directories, or folders of them) into ``--out/FAMILY_calibration.FORMAT``, FAMILY the
+runs' configuration names. The
 command line, the saving and the exit status (1 when the runs lack the figure's data) are those of
 every figure script: :func:`safe_pilco.plotting.script.figure_script`.
 """
@@ -20,7 +21,7 @@ from safe_pilco.plotting.script import figure_script
 
 
 def draw(runs: list[Path], args: argparse.Namespace) -> FigureResult:
-    """The figure pooled over every run given."""
+    """The figure pooled over the seeds of each group of the runs given."""
     return risk_calibration(runs)
 
 

@@ -4,7 +4,8 @@
         [--stem NAME] [--format png pdf] [--dpi 150]
 
 Draws :func:`safe_pilco.plotting.learning_curves` over all the runs given (run directories, or
-folders of them) into ``--out/NAME_learning_curves.FORMAT``, NAME the first run's configuration.
+folders of them), one curve per group (a sweep's grid cell, or a setting), into
+``--out/FAMILY_learning_curves.FORMAT``, FAMILY the runs' configuration names.
 The command line, the saving and the exit status (1 when the runs lack the figure's data) are those
 of every figure script: :func:`safe_pilco.plotting.script.figure_script`.
 """
@@ -20,7 +21,7 @@ from safe_pilco.plotting.script import figure_script
 
 
 def draw(runs: list[Path], args: argparse.Namespace) -> FigureResult:
-    """The figure over every run given (one seed each)."""
+    """The figure over every run given, grouped by what differs (a sweep's grid values)."""
     return learning_curves(runs)
 
 

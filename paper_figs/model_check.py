@@ -3,8 +3,9 @@
     python paper_figs/model_check.py RUN_DIR... [--out DIR]
         [--stem NAME] [--format png pdf] [--dpi 150]
 
-Draws :func:`safe_pilco.plotting.model_check` of the first run given (run directories, or folders
-of them) into ``--out/NAME_model_check.FORMAT``, NAME that run's configuration. The command line,
+Draws :func:`safe_pilco.plotting.model_check` of the first seed of each group of the runs given
+(run directories, or folders of them) into ``--out/FAMILY_model_check.FORMAT``, FAMILY the runs'
+configuration names. The command line,
 the saving and the exit status (1 when the runs lack the figure's data) are those of every figure
 script: :func:`safe_pilco.plotting.script.figure_script`.
 """
@@ -20,8 +21,8 @@ from safe_pilco.plotting.script import figure_script
 
 
 def draw(runs: list[Path], args: argparse.Namespace) -> FigureResult:
-    """The figure of the first run given."""
-    return model_check(runs[0])
+    """The figure of each group's first run."""
+    return model_check(runs)
 
 
 main = figure_script("model_check", draw)

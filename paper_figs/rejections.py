@@ -20,7 +20,7 @@ from safe_pilco.plotting.script import figure_script
 
 
 def draw(runs: list[Path], args: argparse.Namespace) -> FigureResult:
-    """The figure over every run given, one colour per seed."""
+    """The figure over every run given, one colour per run (named by group and seed)."""
     return rejections(runs)
 
 

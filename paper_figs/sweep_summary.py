@@ -4,7 +4,7 @@
     python paper_figs/sweep_summary.py SWEEP_DIR [--out DIR] [--format png pdf] [--dpi 150]
 
 One panel per metric (violating steps over the learned episodes, return of the last learned
-episode, learning iteration of the first success; a cell whose median seed never succeeded is
+episode, learned episode of the first success (1 = the first after the random rollouts); a cell whose median seed never succeeded is
 drawn at the top edge as "never"); one point per grid cell with its IQR as an error bar. Reads
 only ``summary.csv``, so it also works on a copy of that file without the runs.
 """
@@ -31,7 +31,7 @@ from safe_pilco.plotting import save_figure
 PANELS = [
     ("violations", "violating steps (learned episodes)"),
     ("final_return", "return of the last learned episode"),
-    ("first_success", "iteration of the first success"),
+    ("first_success", "learned episode of the first success"),
 ]
 FIXED = {"members", "done", "failed", "success_seeds"}
 

@@ -3,9 +3,9 @@
     python paper_figs/trajectories.py RUN_DIR... [--out DIR] [--episode N]
         [--stem NAME] [--format png pdf] [--dpi 150]
 
-Draws :func:`safe_pilco.plotting.trajectories` of the first run given (``--episode``: the planned
-trajectory drawn, default the last learned one) into ``--out/NAME_trajectories.FORMAT``, NAME that
-run's configuration. The command line, the saving and the exit status (1 when the runs lack the
+Draws :func:`safe_pilco.plotting.trajectories` of the first seed of each group of the runs given
+(``--episode``: the learned episode whose planned trajectory is drawn, default the last) into
+``--out/FAMILY_trajectories.FORMAT``, FAMILY the runs' configuration names. The command line, the saving and the exit status (1 when the runs lack the
 figure's data) are those of every figure script: :func:`safe_pilco.plotting.script.figure_script`.
 """
 
@@ -20,8 +20,9 @@ from safe_pilco.plotting.script import figure_script
 
 
 def draw(runs: list[Path], args: argparse.Namespace) -> FigureResult:
-    """The figure of the first run given, planned trajectory of ``--episode``."""
-    return trajectories(runs[0], episode=args.episode)
+    """The figure of each group's first run, planned trajectory of learned episode
+    ``--episode``."""
+    return trajectories(runs, episode=args.episode)
 
 
 main = figure_script("trajectories", draw, episode=True)

@@ -6,6 +6,7 @@ import argparse
 import json
 import os
 import sys
+import time
 import traceback
 import warnings
 from collections.abc import Callable, Sequence
@@ -13,6 +14,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from .plotting import FIGURES, find_runs, make_figures
+from .progress import ENV_PROGRESS, MODES, duration, for_stream, mode_from_environment, reporting
 from .sweep import (
     BACKENDS,
     SPEC_FILE,
@@ -31,11 +33,18 @@ DEBUG_ENV = "SAFE_PILCO_DEBUG"
 
 
 def _summary(rows: list[dict], out: Path) -> None:
+    from .experiment.run_directory import learned_episode
+
     learned = [r for r in rows if r["kind"] == "learned"]
-    successes = [r["episode"] for r in learned if int(r["success"])]
+    successes = [int(r["episode"]) for r in learned if int(r["success"])]
+    n_random = sum(r["kind"] == "random" for r in rows)  # all done once a learned one exists
     print(f"results: {out} ({len(rows)} episodes; metrics.csv, data.npz, episodes/, checkpoint/)")
     if learned:
-        first = f"first success at episode {successes[0]}" if successes else "no success yet"
+        first = (
+            f"first success in learned episode {learned_episode(successes[0], n_random)}"
+            if successes
+            else "no success yet"
+        )
         print(
             f"learned episodes: {len(learned)}, successful: {len(successes)} ({first}); "
             f"last realised cost {float(learned[-1]['realised_cost']):.2f}"
@@ -54,8 +63,10 @@ def _run(args: argparse.Namespace) -> int:
     if not args.out and not out.resolve().is_relative_to(Path("runs").resolve()):
         raise ConfigError(f"name: {config.name!r} would put the run directory outside runs/")
     args.resumable = out
+    start = time.perf_counter()
     rows = run_experiment(config, out)
     _summary(rows, out)
+    print(f"wall time of this command: {duration(time.perf_counter() - start)}")
     return 0
 
 
@@ -63,8 +74,10 @@ def _resume(args: argparse.Namespace) -> int:
     from .experiment.loop import resume_experiment
 
     args.resumable = args.run_dir
+    start = time.perf_counter()
     rows = resume_experiment(args.run_dir)
     _summary(rows, Path(args.run_dir))
+    print(f"wall time of this command: {duration(time.perf_counter() - start)}")
     return 0
 
 
@@ -121,7 +134,16 @@ def add_figure_arguments(parser: argparse.ArgumentParser, *, metavar: str = "RUN
         "--dpi", type=int, default=150, help="resolution of PNG files (default 150)"
     )
     parser.add_argument(
-        "--episode", type=int, help="episode of the prediction and trajectories figures"
+        "--episode",
+        type=_at_least(1),
+        help="learned episode (1 = the first after the random rollouts) of the prediction and "
+        "trajectories figures (default: each run's last)",
+    )
+    parser.add_argument(
+        "--partial",
+        action="store_true",
+        help="draw whatever can be drawn and exit 0 when at least one figure was made; without "
+        "it, a figure that cannot be drawn (its reason is printed) makes the exit status 2",
     )
 
 
@@ -130,9 +152,14 @@ def _add_figures_command(subparsers: Any) -> argparse.ArgumentParser:
     parser = subparsers.add_parser(
         "figures",
         help="make the paper figures (PNG, PDF) from run directories",
-        description="Make the figures of run directories (grouped by their configuration "
-        "name) as GROUP_FIGURE.png/.pdf; figures whose inputs are missing are skipped, saying "
-        "which file is missing.",
+        description="Make the figures of run directories as FAMILY_FIGURE.png/.pdf. Runs are "
+        "grouped by what differs between them: the members of a sweep by their grid values "
+        "(safety.enabled=true / false), other runs by the configuration keys in which they "
+        "differ; seeds are pooled within a group, never across groups, and the legends and "
+        "titles name the groups. Runs on one environment (a family) are drawn in the same "
+        "figures. Episodes are counted as learned episodes (1 = the first after the random "
+        "rollouts). A figure that cannot be drawn is reported with its reason, one line each, "
+        "and makes the exit status 2 unless --partial is given.",
     )
     add_figure_arguments(parser)
     parser.set_defaults(func=run_figures_command)
@@ -140,19 +167,21 @@ def _add_figures_command(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def run_figures_command(args: argparse.Namespace, *, prog: str = "safe-pilco figures") -> int:
-    """Run ``figures``: 0 when every ``--only`` figure was made at least once (without
-    ``--only``: when any figure was made), else 1. Skipped figures are reported on stderr."""
+    """Run ``figures``: 0 when every figure asked for (``--only``, else all) was drawn for every
+    family of runs; 2 when one could not be drawn (each reason on stderr, one line each; the
+    others are still written), unless ``--partial``, which exits 0 when at least one figure was
+    made. No run directory, or nothing drawn, is 2 too."""
 
     def say(message: str) -> None:
-        if message.startswith("skip"):
+        if message.startswith(("skip", "cannot")):
             print(f"{prog}: {message}", file=sys.stderr)
         else:
             print(message)
 
     runs = find_runs(args.run_dirs)
     if not runs:
-        say(f"skipped everything: no run directory (with config.toml) in {args.run_dirs}")
-        return 1
+        say(f"cannot draw anything: no run directory (with config.toml) in {args.run_dirs}")
+        return 2
     report = make_figures(
         runs,
         args.out,
@@ -164,12 +193,18 @@ def run_figures_command(args: argparse.Namespace, *, prog: str = "safe-pilco fig
     )
     print(
         f"{len(report.made)} figure(s), {len(report.paths)} file(s) in {args.out}; "
-        f"{len(report.skipped)} skipped"
+        f"{len(report.skipped)} could not be drawn"
     )
-    if args.only:
-        made = {figure for figure, _group in report.made}
-        return 0 if all(w in made for w in args.only) else 1
-    return 0 if report.made else 1
+    if not report.made:
+        return 2
+    if report.skipped and not getattr(args, "partial", False):
+        print(
+            f"{prog}: {len(report.skipped)} figure(s) could not be drawn (reasons above); "
+            "--partial draws whatever can be drawn and exits 0",
+            file=sys.stderr,
+        )
+        return 2
+    return 0
 
 
 def figure_script_parser(name: str) -> argparse.ArgumentParser:
@@ -271,6 +306,14 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help=f"show the full traceback of an error (also: {DEBUG_ENV}=1)",
     )
+    parser.add_argument(
+        "--progress",
+        choices=MODES,
+        default=None,
+        help="progress of the long steps (GP fit, policy search, kernel build, sweep members): "
+        "live on a terminal, plain lines every ~10 s otherwise (auto, the default), or always "
+        f"live, plain or off (also: {ENV_PROGRESS}=MODE)",
+    )
     sub = parser.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="run an experiment (a built-in name or a TOML file)")
     run.add_argument(
@@ -343,7 +386,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not debug:
         warnings.showwarning = _show_warning
     try:
-        return int(args.func(args))
+        mode = args.progress or mode_from_environment()
+    except ValueError as exc:  # a bad $SAFE_PILCO_PROGRESS
+        print(f"safe-pilco: configuration error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        with reporting(for_stream(sys.stdout, mode)):  # the library alone is silent
+            return int(args.func(args))
     except KeyboardInterrupt:
         if debug:
             traceback.print_exc()

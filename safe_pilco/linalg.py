@@ -1,4 +1,4 @@
-"""Guarded dense linear algebra used by the GP models."""
+"""Guarded dense linear algebra used by the GP models and the RBF controller."""
 
 from __future__ import annotations
 
@@ -22,6 +22,19 @@ def jittered_cholesky(
 
     Returns:
         chol: ``(..., n, n)`` lower-triangular factor, and the relative jitter used (0.0 if none).
+
+    Example:
+        >>> import warnings, torch
+        >>> A = torch.tensor([[4.0, 2.0], [2.0, 3.0]], dtype=torch.float64)
+        >>> chol, jitter = jittered_cholesky(A)
+        >>> bool(torch.allclose(chol @ chol.T, A)), jitter
+        (True, 0.0)
+        >>> singular = torch.ones(2, 2, dtype=torch.float64)  # rank 1: the plain Cholesky fails
+        >>> with warnings.catch_warnings(record=True) as caught:
+        ...     warnings.simplefilter("always")
+        ...     chol, jitter = jittered_cholesky(singular, name="ones")
+        >>> jitter > 0, len(caught), bool(torch.allclose(chol @ chol.T, singular, atol=1e-6))
+        (True, 1, True)
     """
     if not bool(torch.isfinite(matrix).all()):
         raise NumericalError(f"{name}: cannot factorise, it contains NaN/inf")

@@ -9,6 +9,10 @@ The objective is ``evaluate(point, with_grad) -> (value, grads) | None``. A poin
 evaluated (``None``), a non-finite value or a non-finite gradient is handed to the line search as
 ``+inf`` with a zero gradient, so the search backs off; the run remembers its last point with a
 finite value and gradient, and returns to it when its final point is not finite.
+
+A ``monitor(evaluation, value)`` is told of every evaluation the search makes (its number in
+this run, from 1, and the objective, ``inf`` where it was not finite): the hook the progress
+display uses (:class:`safe_pilco.progress.OptimizerProgress`).
 """
 
 from __future__ import annotations
@@ -30,6 +34,10 @@ Evaluation = tuple[Tensor, list[Tensor] | None] | None
 #: parameter, not to be modified), with the gradient when ``with_grad``.
 Evaluate = Callable[[list[Tensor], bool], Evaluation]
 
+#: ``monitor(evaluation, value)``: called after each evaluation of the search (numbered from 1
+#: within the run) with its objective (``inf`` where it was not finite or failed).
+Monitor = Callable[[int, float], None]
+
 #: How many recent finite evaluations a run remembers: L-BFGS ends on a point its line search
 #: evaluated, so the final value is usually known without evaluating it again.
 _RECENT = 8
@@ -46,6 +54,17 @@ class LBFGSRun:
         evaluations: objective/gradient evaluations (line search included).
         problem: the first numerical problem met (``None`` if there was none).
         rolled_back: whether ``point`` is the last finite point rather than the final one.
+
+    Example:
+        >>> import torch
+        >>> def f(p, with_grad):  # f(x) = (x - 1)², from x = 3: a finite run, nothing rolled back
+        ...     return ((p[0] - 1) ** 2).sum(), [2 * (p[0] - 1)] if with_grad else None
+        >>> run = minimize_lbfgs([torch.tensor([3.0], dtype=torch.float64)], f,
+        ...                      line_search_fn="strong_wolfe")
+        >>> isinstance(run, LBFGSRun), run.point[0].tolist(), run.value
+        (True, [1.0], 0.0)
+        >>> run.problem is None, run.rolled_back, run.evaluations > 0
+        (True, False, True)
     """
 
     point: list[Tensor]
@@ -55,15 +74,35 @@ class LBFGSRun:
     rolled_back: bool
 
 
-def minimize_lbfgs(start: list[Tensor], evaluate: Evaluate, **lbfgs_options: Any) -> LBFGSRun:
+def minimize_lbfgs(
+    start: list[Tensor],
+    evaluate: Evaluate,
+    *,
+    monitor: Monitor | None = None,
+    **lbfgs_options: Any,
+) -> LBFGSRun:
     """Minimise ``evaluate`` from ``start`` (copied, not modified) by one
     :class:`torch.optim.LBFGS` step with ``lbfgs_options`` (e.g. ``max_iter``,
-    ``line_search_fn="strong_wolfe"``).
+    ``line_search_fn="strong_wolfe"``); ``monitor`` (see :data:`Monitor`) is told of each
+    evaluation of the search.
 
     The final point's value is taken from the search's own evaluations when it evaluated that
     point (L-BFGS normally ends on one); otherwise one evaluation without gradient gives it (and
     one more the last finite point's, when the final point was not finite). Exceptions raised by
     ``evaluate`` propagate.
+
+    Example:
+        >>> import torch
+        >>> def f(p, with_grad):  # f(x) = Σ (x - 2)², from x = 0
+        ...     return ((p[0] - 2) ** 2).sum(), [2 * (p[0] - 2)] if with_grad else None
+        >>> seen = []
+        >>> run = minimize_lbfgs([torch.zeros(2, dtype=torch.float64)], f,
+        ...                      monitor=lambda k, v: seen.append((k, v)),
+        ...                      line_search_fn="strong_wolfe")
+        >>> run.point[0].tolist(), run.value
+        ([2.0, 2.0], 0.0)
+        >>> seen[0], len(seen) == run.evaluations
+        ((1, 8.0), True)
     """
     params = [t.detach().clone().requires_grad_(True) for t in start]
     last_finite = [t.detach().clone() for t in start]
@@ -76,6 +115,12 @@ def minimize_lbfgs(start: list[Tensor], evaluate: Evaluate, **lbfgs_options: Any
         return [p.detach() for p in params]
 
     def closure() -> Tensor:
+        value = searched()
+        if monitor is not None:
+            monitor(evaluations, float(value))
+        return value
+
+    def searched() -> Tensor:
         nonlocal evaluations, problem
         evaluations += 1
         optimizer.zero_grad()

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
+from . import progress
 from ._validation import as_tensor, check_gaussian
 from .errors import NumericalError
 from .models.mgpr import MGPR, FitResult
@@ -399,6 +400,11 @@ class PILCO:
         gradient becomes NaN/inf is rolled back to its last finite parameters and reported, and
         never returned as a NaN policy. The objective is the expected cost averaged over the
         initial distributions.
+
+        Progress (restart, evaluations, current and best objective, elapsed time; a final line
+        with the best objective returned) goes to the reporter of :mod:`safe_pilco.progress`:
+        nothing by default; ``with safe_pilco.progress.reporting("auto"):`` around the call
+        shows it (live on a terminal, plain lines otherwise), as the ``safe-pilco`` command does.
         """
         if maxiter < 1 or restarts < 1:
             raise ValueError(f"maxiter, restarts: expected >= 1, got {maxiter}, {restarts}")
@@ -409,17 +415,28 @@ class PILCO:
         names = _trainable_names(controller)
         evaluate = self._evaluator(objective)
         states, runs = [], []
-        for r in range(restarts):
-            if r > 0:
-                controller.randomize(gen)
-            run = minimize_lbfgs(
-                [getattr(controller, name).detach() for name in names], evaluate, **options
+        with progress.task("policy search") as task:  # silent unless a reporter is set
+            shown = progress.OptimizerProgress(task, restarts)
+            for r in range(restarts):
+                if r > 0:
+                    controller.randomize(gen)
+                run = minimize_lbfgs(
+                    [getattr(controller, name).detach() for name in names],
+                    evaluate,
+                    monitor=shown.monitor(r),
+                    **options,
+                )
+                with torch.no_grad():
+                    for name, value in zip(names, run.point, strict=True):
+                        getattr(controller, name).copy_(value)
+                states.append(copy.deepcopy(controller.state_dict()))
+                runs.append(run)
+            finite = [run.value for run in runs if math.isfinite(run.value)]
+            task.finish(
+                restarts=restarts,
+                evaluations=sum(run.evaluations for run in runs),
+                best_objective=min(finite) if finite else math.inf,
             )
-            with torch.no_grad():
-                for name, value in zip(names, run.point, strict=True):
-                    getattr(controller, name).copy_(value)
-            states.append(copy.deepcopy(controller.state_dict()))
-            runs.append(run)
         costs = [run.value for run in runs]
         messages = [
             f"restart {r}: {run.problem} (rolled back to the last finite parameters)"

@@ -92,7 +92,19 @@ def _checked(name: object, what: str = "kernel") -> KernelName:
 def kernel_from_environment() -> KernelName:
     """The default of :func:`kernel`: ``$SAFE_PILCO_KERNEL``, else ``"torch"`` where
     ``$SAFE_PILCO_NO_FUSED`` is set true, else ``"auto"``. ``ValueError`` for a value of
-    ``SAFE_PILCO_KERNEL`` that is none of the three."""
+    ``SAFE_PILCO_KERNEL`` that is none of the three.
+
+    Example:
+        >>> import os
+        >>> saved = os.environ.get(ENV_KERNEL)
+        >>> os.environ[ENV_KERNEL] = "Torch"  # case and spaces are ignored
+        >>> kernel_from_environment()
+        'torch'
+        >>> if saved is None:
+        ...     del os.environ[ENV_KERNEL]
+        ... else:
+        ...     os.environ[ENV_KERNEL] = saved
+    """
     value = os.environ.get(ENV_KERNEL, "").strip().lower()
     if value:
         return _checked(value, ENV_KERNEL)
@@ -117,7 +129,17 @@ def kernel(name: str) -> AbstractContextManager[KernelName]: ...
 def kernel(name: str | None = None) -> KernelName | AbstractContextManager[KernelName]:
     """``kernel()``: the implementation in use here (see the module's docstring for where it
     comes from). ``kernel(name)``: a context manager running its block with ``name``
-    (``"auto"``, ``"fused"`` or ``"torch"``; ``ValueError`` for anything else), restored after."""
+    (``"auto"``, ``"fused"`` or ``"torch"``; ``ValueError`` for anything else), restored after.
+
+    Example:
+        >>> with kernel("torch"):
+        ...     kernel()
+        'torch'
+        >>> kernel("quick")
+        Traceback (most recent call last):
+        ...
+        ValueError: kernel: expected 'auto', 'fused' or 'torch', got 'quick'
+    """
     if name is None:
         block = _block.get()
         if block is not None:
@@ -129,7 +151,13 @@ def kernel(name: str | None = None) -> KernelName | AbstractContextManager[Kerne
 def kernel_source() -> str:
     """Where the value of :func:`kernel` in use here comes from, in words (for messages):
     ``"safe_pilco.settings.kernel('torch')"`` (a block), ``"safe_pilco.settings.set_kernel
-    ('torch')"``, ``"SAFE_PILCO_KERNEL=torch"``, ``"SAFE_PILCO_NO_FUSED"`` or ``"the default"``."""
+    ('torch')"``, ``"SAFE_PILCO_KERNEL=torch"``, ``"SAFE_PILCO_NO_FUSED"`` or ``"the default"``.
+
+    Example:
+        >>> with kernel("torch"):
+        ...     kernel_source()
+        "safe_pilco.settings.kernel('torch')"
+    """
     block = _block.get()
     if block is not None:
         return f"safe_pilco.settings.kernel({block!r})"
@@ -146,7 +174,15 @@ def kernel_source() -> str:
 def set_kernel(name: str | None) -> KernelName | None:
     """Set the process-wide value of :func:`kernel` (``None``: the environment's default again);
     returns the value it replaces (``None`` where none was set). ``with kernel(...)`` blocks
-    still override it where they run."""
+    still override it where they run.
+
+    Example:
+        >>> before = set_kernel("torch")
+        >>> kernel(), kernel_source()
+        ('torch', "safe_pilco.settings.set_kernel('torch')")
+        >>> set_kernel(before)
+        'torch'
+    """
     global _process
     before = _process
     _process = None if name is None else _checked(name)
@@ -160,6 +196,11 @@ def use_fused() -> bool:
     ``"torch"``: ``False`` (nothing is built or loaded). ``"auto"``: whether the kernel is
     available (built on the first call). ``"fused"``: ``True``, or
     :class:`~safe_pilco.errors.KernelUnavailable` with the reason it cannot be built or loaded.
+
+    Example:
+        >>> with kernel("torch"):  # nothing is built or loaded
+        ...     use_fused()
+        False
     """
     name = kernel()
     if name == "torch":

@@ -19,7 +19,25 @@ from ._validation import as_tensor, check_finite, check_positive
 
 
 class StateNormalizer:
-    """``z = (x - offset) / scale`` with ``offset, scale: (D,)``."""
+    """``z = (x - offset) / scale`` with ``offset, scale: (D,)`` (``scale > 0``).
+
+    Gaussians map exactly: ``N(m, S)`` on ``x`` is ``N((m - offset) / scale,
+    diag(scale)⁻¹ S diag(scale)⁻¹)`` on ``z``.
+
+    Example:
+        >>> import torch
+        >>> norm = StateNormalizer([1.0, 0.0], [2.0, 0.5])
+        >>> x = torch.tensor([3.0, 1.0], dtype=torch.float64)
+        >>> norm.normalize(x).tolist(), norm.to_raw(norm.normalize(x)).tolist()
+        ([1.0, 2.0], [3.0, 1.0])
+        >>> mean, cov = norm.to_raw_gaussian(torch.zeros(2, dtype=torch.float64), torch.eye(2, dtype=torch.float64))
+        >>> mean.tolist(), cov.tolist()  # cov_x = diag(scale) I diag(scale)
+        ([1.0, 0.0], [[4.0, 0.0], [0.0, 0.25]])
+        >>> StateNormalizer([0.0], [0.0])
+        Traceback (most recent call last):
+        ...
+        ValueError: scale: expected all entries > 0, got min 0 in a tensor of shape (1,)
+    """
 
     def __init__(self, offset: Tensor, scale: Tensor) -> None:
         self.offset = as_tensor(offset, "offset")
@@ -34,10 +52,12 @@ class StateNormalizer:
 
     @property
     def state_dim(self) -> int:
+        """``D``."""
         return self.offset.shape[0]
 
     @classmethod
     def identity(cls, state_dim: int) -> StateNormalizer:
+        """``z = x``: offset 0, scale 1 (float64)."""
         return cls(
             torch.zeros(state_dim, dtype=torch.float64), torch.ones(state_dim, dtype=torch.float64)
         )
@@ -46,7 +66,16 @@ class StateNormalizer:
     def from_data(
         cls, states: np.ndarray | Tensor, angle_dims: Sequence[int] = (), min_scale: float = 1e-6
     ) -> StateNormalizer:
-        """Mean and standard deviation of ``states: (N, D)``; angle dims keep scale 1, offset 0."""
+        """Mean and standard deviation (``1/N``) of ``states: (N, D)``, the scale at least
+        ``min_scale``; angle dims keep scale 1, offset 0 (a single state: scale 1).
+
+        Example:
+            >>> import torch
+            >>> states = torch.tensor([[0.0, 3.0], [2.0, -3.0]], dtype=torch.float64)
+            >>> norm = StateNormalizer.from_data(states, angle_dims=[1])
+            >>> norm.offset.tolist(), norm.scale.tolist()
+            ([1.0, 0.0], [1.0, 1.0])
+        """
         x = as_tensor(states, "states")
         if x.dim() != 2 or x.shape[0] < 1:
             raise ValueError(f"states: expected shape (N, D) with N >= 1, got {tuple(x.shape)}")
@@ -79,10 +108,12 @@ class StateNormalizer:
         return self.to_raw(mean), cov * (s[:, None] * s[None, :])
 
     def state_dict(self) -> dict[str, list[float]]:
+        """``{"offset": [...], "scale": [...]}`` (JSON-ready; :meth:`from_state_dict` reads it)."""
         return {"offset": self.offset.tolist(), "scale": self.scale.tolist()}
 
     @classmethod
     def from_state_dict(cls, state: dict[str, list[float]]) -> StateNormalizer:
+        """The normaliser saved by :meth:`state_dict` (float64)."""
         return cls(
             torch.tensor(state["offset"], dtype=torch.float64),
             torch.tensor(state["scale"], dtype=torch.float64),

@@ -22,8 +22,10 @@ from ..policy.controllers import Controller, LinearController, RBFController
 from ..policy.costs import Cost, FeatureCost, NormalizedCost, QuadraticCost, SaturatingCost
 from ..policy.features import StateFeatures, select
 from ..safety.constraints import BoxConstraint, Constraint, EllipsoidObstacle, HalfspaceConstraint
+from ..safety.monitor import LinearBackup, constrained_dims
 from ..safety.risk import RiskEstimator
 from ..safety.safe_pilco import SafePILCO
+from ..safety.sampling import SampledVerifier
 from ..transforms import StateNormalizer
 from .config import ConfigError, ExperimentConfig
 from .rollout import Episode
@@ -208,10 +210,36 @@ def build_risk_estimator(
     return RiskEstimator(constraints, config.safety.aggregation, normalizer=normalizer)
 
 
+def build_verifier(
+    config: ExperimentConfig,
+    constraints: Sequence[Constraint],
+    normalizer: StateNormalizer,
+    seed: int,
+) -> SampledVerifier | None:
+    """Sampled verification (``safety.verify = "samples"``, ``verify_samples``,
+    ``verify_confidence``) of the constraints, its draws seeded by ``seed``; ``None`` for
+    ``"none"``."""
+    safety = config.safety
+    if safety.verify == "none" or not constraints:
+        return None
+    return SampledVerifier(
+        constraints,
+        safety.verify_samples,
+        safety.verify_confidence,
+        normalizer=normalizer,
+        seed=seed,
+    )
+
+
 def build_safe_pilco(
-    config: ExperimentConfig, pilco: PILCO, estimator: RiskEstimator, penalty: float
+    config: ExperimentConfig,
+    pilco: PILCO,
+    estimator: RiskEstimator,
+    penalty: float,
+    verifier: SampledVerifier | None = None,
 ) -> SafePILCO:
-    """Safe-PILCO's accept/reject rule (table ``safety``) around ``pilco``, at penalty λ."""
+    """Safe-PILCO's accept/reject rule (table ``safety``) around ``pilco``, at penalty λ, with
+    sampled verification when ``verifier`` is given (:func:`build_verifier`)."""
     safety = config.safety
     return SafePILCO(
         pilco,
@@ -222,4 +250,40 @@ def build_safe_pilco(
         decrease=safety.decrease,
         relax_below=safety.relax_below,
         max_attempts=safety.max_attempts,
+        verifier=verifier,
     )
+
+
+def build_monitor_dims(
+    config: ExperimentConfig, constraints: Sequence[Constraint], state_dim: int
+) -> tuple[int, ...]:
+    """The coordinates the monitor watches: ``safety.monitor_dims``, or (empty) the coordinates
+    the constraints read (:func:`~safe_pilco.safety.monitor.constrained_dims`)."""
+    dims = tuple(config.safety.monitor_dims) or constrained_dims(constraints)
+    if any(d >= state_dim for d in dims) or len(set(dims)) != len(dims):
+        raise ConfigError(
+            f"safety.monitor_dims: expected distinct indices in [0, {state_dim}), got {list(dims)}"
+        )
+    return dims
+
+
+def build_backup_controller(
+    config: ExperimentConfig, state_dim: int, low: np.ndarray, high: np.ndarray
+) -> LinearBackup:
+    """The monitor's backup controller ``u = clip(-K (x - r), low, high)`` of
+    ``safety.monitor_gain`` (``K``: one row of ``state_dim`` numbers per action) and
+    ``safety.monitor_reference`` (``r``; empty: zeros)."""
+    spec = config.safety
+    gain = np.array(spec.monitor_gain, dtype=np.float64)
+    F = np.asarray(low).reshape(-1).shape[0]
+    if gain.shape != (F, state_dim):
+        raise ConfigError(
+            f"safety.monitor_gain: expected {F} row(s) of {state_dim} numbers (one row per "
+            f"action), got shape {tuple(gain.shape)}"
+        )
+    reference = np.array(spec.monitor_reference or [0.0] * state_dim, dtype=np.float64)
+    if reference.shape != (state_dim,):
+        raise ConfigError(
+            f"safety.monitor_reference: expected {state_dim} numbers, got {reference.shape[0]}"
+        )
+    return LinearBackup(gain, reference, low, high)

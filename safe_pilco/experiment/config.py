@@ -224,7 +224,19 @@ def apply_overrides(config: ExperimentConfig, overrides: list[str]) -> Experimen
 def read_toml(path: Path | str) -> dict[str, Any]:
     """The table in a TOML file; :class:`ConfigError` naming the file when it is missing, not a
     regular file, unreadable, not UTF-8 text or not valid TOML (a leading UTF-8 byte-order mark
-    is allowed)."""
+    is allowed).
+
+    Example:
+        >>> import tempfile
+        >>> with tempfile.TemporaryDirectory() as d:
+        ...     _ = (Path(d) / "a.toml").write_text('horizon = 30' + chr(10) + '[cost]' + chr(10) + 'width = 0.5')
+        ...     read_toml(Path(d) / "a.toml")
+        {'horizon': 30, 'cost': {'width': 0.5}}
+        >>> read_toml("no-such.toml")
+        Traceback (most recent call last):
+        ...
+        safe_pilco.experiment.rules.ConfigError: no-such.toml: no such file
+    """
     path = Path(path)
     try:
         mode = path.stat().st_mode

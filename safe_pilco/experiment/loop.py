@@ -28,23 +28,27 @@ from ..pilco import PILCO
 from ..policy.controllers import Controller
 from ..policy.features import StateFeatures
 from ..safety.filter import FilteredPolicy, filter_from_config
+from ..safety.monitor import MonitoredPolicy, TubeMonitor
 from ..safety.mpc import mpc_from_config
 from ..safety.risk import RiskEstimator
 from ..safety.safe_pilco import SafeDecision
 from ..transforms import StateNormalizer
 from .builders import (
+    build_backup_controller,
     build_constraints,
     build_controller,
     build_cost,
+    build_monitor_dims,
     build_normalizer,
     build_pilco,
     build_risk_estimator,
     build_safe_pilco,
+    build_verifier,
     make_env,
     next_model,
 )
 from .config import ConfigError, ExperimentConfig, to_toml, validate
-from .prediction import predict
+from .prediction import Prediction, predict
 from .rollout import Episode, Policy, controller_policy, random_policy, rollout, training_pairs
 from .run_directory import (
     RunDirectory,
@@ -102,6 +106,20 @@ class LearningLoop:
         self.raw_cost = build_cost(config, self.features)
         self.constraints = build_constraints(config, self.state_dim)
         self.safety = config.safety
+        monitoring = self.safety.monitor != "off"
+        self.monitor_dims = (
+            build_monitor_dims(config, self.constraints, self.state_dim) if monitoring else ()
+        )
+        self.backup_controller = (
+            build_backup_controller(
+                config,
+                self.state_dim,
+                np.asarray(act_space.low, float),
+                np.asarray(act_space.high, float),
+            )
+            if self.safety.monitor == "controller"
+            else None
+        )
         self.penalty = float(self.safety.penalty)
         self.last_accepted: dict[str, torch.Tensor] | None = None
         self.decisions: list[dict[str, Any]] = []
@@ -395,7 +413,8 @@ class LearningLoop:
         self._save(index, episode, arrays, row)
         self.say(
             f"episode {index}: model fit {t1 - t0:.1f} s (n = {extra['num_data']}), GP-MPC "
-            f"{1e3 * float(arrays['mpc_seconds'].mean()):.0f} ms per step, realised "
+            f"{1e3 * float(arrays['mpc_seconds'].mean()):.0f} ms per step, rollout "
+            f"{t3 - t1:.1f} s, realised "
             f"{row['realised_cost']:.2f}, violations {row['violations']}, success "
             f"{bool(row['success'])}"
         )
@@ -421,8 +440,8 @@ class LearningLoop:
         )
         self._save(index, episode, {} if filtered is None else filtered.arrays(), row)
         self.say(
-            f"episode {index}: random rollout, {episode.length} steps, realised cost "
-            f"{row['realised_cost']:.2f}, violations {row['violations']}"
+            f"episode {index}: random rollout, {episode.length} steps in {seconds:.1f} s, "
+            f"realised cost {row['realised_cost']:.2f}, violations {row['violations']}"
         )
 
     def _learned_episode(self, index: int) -> None:
@@ -460,20 +479,27 @@ class LearningLoop:
             extra["rejected_candidates"] = decision.attempts - int(decision.accepted)
             extra["penalty"] = round(decision.penalty, 6)
             extra["decision"] = decision.source
+            extra |= _verification_columns(decision)
         if decision is not None and not decision.executable:
             # Nothing judged safe to run: no rollout at all in this iteration.
             row = {"episode": index, "kind": "rejected", "steps": 0, **extra}
             self._save(index, None, {}, row)
             self.say(
-                f"iteration {index}: every candidate rejected ({searched}); no policy is judged "
+                f"iteration {index}: model fit {t1 - t0:.1f} s, policy search {t2 - t1:.1f} s: "
+                f"every candidate rejected ({searched}); no policy is judged "
                 "safe, nothing was run on the environment"
             )
             return
-        episode, filtered = self._run_policy(index)
+        episode, filtered, monitored = self._run_policy(index, prediction)
         if filtered is not None:
             extra["interventions"] = filtered.interventions
         t3 = time.perf_counter()
         arrays = prediction.arrays() | ({} if filtered is None else filtered.arrays())
+        monitor_text = ""
+        if monitored is not None:
+            monitor_arrays, monitor_columns, monitor_text = _monitor_record(monitored, episode)
+            arrays |= monitor_arrays
+            extra |= monitor_columns
         row = self._episode_row(
             index, "learned", episode, rollout_seconds=round(t3 - t2, 3), **extra
         )
@@ -487,10 +513,11 @@ class LearningLoop:
             self.say(f"episode {index}: GP fit: {note}")
         self.say(
             f"episode {index}: model fit {t1 - t0:.1f} s (n = {X.shape[0]}), policy search "
-            f"{t2 - t1:.1f} s ({searched}), predicted cost {prediction.cost:.2f} "
-            f"(std <= {prediction.cost_std_bound:.2f}){risk_text}, realised "
+            f"{t2 - t1:.1f} s ({searched}), prediction and rollout {t3 - t2:.1f} s, predicted "
+            f"cost {prediction.cost:.2f} (std <= {prediction.cost_std_bound:.2f}){risk_text}, "
+            "realised "
             f"{row['realised_cost']:.2f}, violations {row['violations']}, success "
-            f"{bool(row['success'])}"
+            f"{bool(row['success'])}{monitor_text}"
         )
         if not math.isfinite(prediction.cost):
             raise NumericalError(f"episode {index}: the predicted cost is not finite")
@@ -543,25 +570,119 @@ class LearningLoop:
             )
             searched = f"{search.evaluations} evaluations"
             return None, searched + "".join(f"; {m}" for m in search.messages)  # rollbacks
-        assert estimator is not None
-        safe = build_safe_pilco(self.config, pilco, estimator, self.penalty)
+        assert estimator is not None and self.normalizer is not None
+        verifier = build_verifier(
+            self.config, self.constraints, self.normalizer, seed=self._seed(index, 6)
+        )
+        safe = build_safe_pilco(self.config, pilco, estimator, self.penalty, verifier)
         safe.last_accepted = self.last_accepted
         decision = safe.optimize_policy(spec.maxiter, restarts, seed=self._seed(index, 4))
         self.penalty, self.last_accepted = safe.penalty, safe.last_accepted
         self.decisions.append({"episode": index, **decision.to_dict()})
         risks = ", ".join(f"{r:.2e}" for r in decision.candidate_risks)
-        return decision, f"{decision.attempts} attempt(s), candidate risks [{risks}]"
+        summary = f"{decision.attempts} attempt(s), candidate risks [{risks}]"
+        if verifier is not None:
+            bounds = ", ".join(
+                "-" if b is None else f"{b:.2e}" for b in decision.candidate_sampled_bounds
+            )
+            summary += (
+                f", sampled bounds [{bounds}] (S = {verifier.samples}, "
+                f"{100 * verifier.confidence:g}% Clopper-Pearson)"
+            )
+        return decision, summary
 
-    def _run_policy(self, index: int) -> tuple[Episode, FilteredPolicy | None]:
-        """Run the controller on the environment (behind the safety filter when enabled)."""
+    def _run_policy(
+        self, index: int, prediction: Prediction
+    ) -> tuple[Episode, FilteredPolicy | None, MonitoredPolicy | None]:
+        """Run the controller on the environment (behind the safety filter when enabled, under
+        the monitor of ``prediction`` when ``safety.monitor`` is on)."""
         assert self.controller is not None and self.normalizer is not None
         assert self.model is not None
         policy = controller_policy(self.controller, self.normalizer, self.features)
         filtered = None
         if self.config.filter.enabled:
             filtered = self._filtered(policy, self.model, self.normalizer)
-        episode = self._rollout(filtered or policy, index)
-        return episode, filtered
+        monitored = None
+        if self.safety.monitor != "off":
+            monitored = self._monitored(filtered or policy, prediction)
+        episode = self._rollout(monitored or filtered or policy, index)
+        return episode, filtered, monitored
+
+    def _monitored(self, policy: Policy, prediction: Prediction) -> MonitoredPolicy:
+        """``policy`` under the monitor of ``prediction`` (``safety.monitor``, its confidence
+        and coordinates) with the backup the action names."""
+        assert self.model is not None and self.normalizer is not None
+        spec = self.safety
+        monitor = TubeMonitor(
+            prediction.means.numpy(),
+            prediction.covs.numpy(),
+            self.monitor_dims,
+            spec.monitor_confidence,
+        )
+        space = self.env.action_space
+        low, high = np.asarray(space.low, float), np.asarray(space.high, float)  # type: ignore[attr-defined]
+        backup: Policy | None = None
+        if spec.monitor == "zero":
+            backup = _constant_policy(np.clip(np.zeros(self.action_dim), low, high))
+        elif spec.monitor == "filter":
+            backup = self._filtered(policy, self.model, self.normalizer)
+        elif spec.monitor == "controller":
+            backup = self.backup_controller
+        return MonitoredPolicy(policy, monitor, spec.monitor, backup)
+
+
+def _constant_policy(action: np.ndarray) -> Policy:
+    """The policy that applies ``action`` at every state."""
+    return lambda _state: action.copy()
+
+
+def _verification_columns(decision: SafeDecision) -> dict[str, Any]:
+    """The metrics.csv columns of sampled verification (none without it): the sampled rate
+    and its upper bound of the policy run (empty when nothing was run), ``S``, confidence."""
+    if decision.verify_samples is None:
+        return {}
+    out: dict[str, Any] = {
+        "verify_samples": decision.verify_samples,
+        "verify_confidence": decision.verify_confidence,
+    }
+    if decision.sampled_risk is not None and decision.sampled_risk_bound is not None:
+        out["sampled_risk"] = decision.sampled_risk
+        out["sampled_risk_bound"] = float(f"{decision.sampled_risk_bound:.6g}")
+    return out
+
+
+def _monitor_record(
+    monitored: MonitoredPolicy, episode: Episode
+) -> tuple[dict[str, np.ndarray], dict[str, Any], str]:
+    """What a monitored episode records: its file's arrays, its metrics.csv columns
+    (``monitor_exits``: states ``t >= 1`` outside the tube; ``handovers``: 0 or 1;
+    ``handover_step``) and a note for the progress line."""
+    arrays = monitored.arrays(episode.states)
+    columns: dict[str, Any] = {
+        "monitor_exits": int(arrays["monitor_outside"].sum()),
+        "handovers": int(monitored.handed_over),
+    }
+    backup = monitored.backup
+    if isinstance(backup, FilteredPolicy):
+        arrays |= {f"monitor_{k}": v for k, v in backup.arrays().items()}
+        columns["interventions"] = backup.interventions
+    text = ""
+    if monitored.events:
+        first = monitored.events[0]
+        columns["handover_step"] = first.step if monitored.handed_over else ""
+        what = {
+            "record": "recorded",
+            "zero": "zero action from then on",
+            "filter": "safety filter from then on",
+            "controller": "backup controller from then on",
+            "stop": "episode stopped",
+        }[first.action]
+        text = (
+            f", monitor: outside the predicted tube at step {first.step} (d² = "
+            f"{first.distance:.3g} > {first.threshold:.3g}), {what}; "
+            f"{columns['monitor_exits']} state(s) outside"
+        )
+    return arrays, columns, text
 
 
 def _model_type(model: MGPR | None) -> str:

@@ -16,6 +16,11 @@ from ..transforms import StateNormalizer
 Policy = Callable[[np.ndarray], np.ndarray]
 
 
+class EndEpisode(Exception):
+    """Raised by a policy to end the episode at the state it was given, before acting there
+    (:func:`rollout` records the episode up to that state)."""
+
+
 @dataclass
 class Episode:
     """One episode at the decision times ``t = 0..T`` (``T`` may be shorter on termination).
@@ -86,6 +91,8 @@ def rollout(
         horizon: number of decisions ``T``.
         subs: action repeat (the state is recorded every ``subs`` steps).
         seed, options: passed to ``env.reset``.
+
+    A policy that raises :class:`EndEpisode` ends the episode at the state it was given.
     """
     if horizon < 1 or subs < 1:
         raise ValueError(f"horizon, subs: expected >= 1, got {horizon}, {subs}")
@@ -94,7 +101,10 @@ def rollout(
     actions, rewards, g_values, violations = [], [], [], []
     terminated = False
     for _ in range(horizon):
-        action = np.asarray(policy(states[-1]), dtype=np.float64).reshape(-1)
+        try:
+            action = np.asarray(policy(states[-1]), dtype=np.float64).reshape(-1)
+        except EndEpisode:
+            break
         reward, worst_g, violated, applied = 0.0, None, False, action
         for _ in range(subs):
             obs, r, terminated, truncated, info = env.step(action)
@@ -116,9 +126,11 @@ def rollout(
             break
     return Episode(
         states=np.stack(states),
-        actions=np.stack(actions),
+        actions=np.stack(actions) if actions else np.zeros((0, *env.action_space.shape)),
         rewards=np.asarray(rewards),
-        constraint_values=np.stack(g_values) if len(g_values) == len(actions) else None,
+        constraint_values=(
+            np.stack(g_values) if g_values and len(g_values) == len(actions) else None
+        ),
         violations=np.asarray(violations, dtype=bool),
         terminated=bool(terminated),
     )

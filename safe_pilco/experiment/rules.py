@@ -30,7 +30,12 @@ MAX_DIM = 1_000
 
 
 class ConfigError(SafePilcoError, ValueError):
-    """An experiment configuration is invalid; the message names the key."""
+    """An experiment configuration is invalid; the message names the key.
+
+    Example:
+        >>> issubclass(ConfigError, ValueError), issubclass(FieldError, ConfigError)
+        (True, True)
+    """
 
 
 class FieldError(ConfigError):
@@ -79,9 +84,17 @@ def _check_length(items: Any, key: str, limit: int = MAX_DIM) -> None:
 
 class Rule:
     """What one field accepts: :meth:`parse` returns the value as stored (ints of float fields
-    as floats, lists as tuples) or raises :class:`FieldError` naming ``key``."""
+    as floats, lists as tuples) or raises :class:`FieldError` naming ``key``.
+
+    Example:
+        >>> Rule().parse(1, "key")  # each kind of field overrides parse
+        Traceback (most recent call last):
+        ...
+        NotImplementedError
+    """
 
     def parse(self, value: Any, key: str) -> Any:
+        """``value`` as stored, or :class:`FieldError` naming ``key`` when the rule refuses it."""
         raise NotImplementedError
 
 
@@ -113,7 +126,17 @@ class Int(Rule):
 @dataclass(frozen=True)
 class Real(Rule):
     """A finite number within the given bounds (``gt``/``ge`` below, ``lt``/``le`` above), stored
-    as a float; ``message`` is the error's text."""
+    as a float; ``message`` is the error's text.
+
+    Example:
+        >>> rule = Real("expected a number in (0, 1]", gt=0.0, le=1.0)
+        >>> rule.parse(1, "discount"), rule.accepts(0.0)
+        (1.0, False)
+        >>> rule.parse(float("nan"), "discount")
+        Traceback (most recent call last):
+        ...
+        safe_pilco.experiment.rules.FieldError: discount: expected a number in (0, 1]
+    """
 
     message: str
     gt: float | None = None
@@ -122,6 +145,7 @@ class Real(Rule):
     le: float | None = None
 
     def accepts(self, v: Any) -> bool:
+        """Whether ``v`` is a finite number (not a bool) within the bounds."""
         return (
             _finite(v)
             and (self.gt is None or v > self.gt)
@@ -138,7 +162,16 @@ class Real(Rule):
 
 @dataclass(frozen=True)
 class Choice(Rule):
-    """One of the given strings."""
+    """One of the given strings.
+
+    Example:
+        >>> Choice(("rbf", "linear")).parse("rbf", "controller.type")
+        'rbf'
+        >>> Choice(("rbf", "linear")).parse("mlp", "controller.type")
+        Traceback (most recent call last):
+        ...
+        safe_pilco.experiment.rules.FieldError: controller.type: expected 'rbf' or 'linear', got 'mlp'
+    """
 
     options: tuple[str, ...]
 
@@ -150,7 +183,16 @@ class Choice(Rule):
 
 @dataclass(frozen=True)
 class Flag(Rule):
-    """``true`` or ``false``."""
+    """``true`` or ``false``.
+
+    Example:
+        >>> Flag().parse(True, "normalize")
+        True
+        >>> Flag().parse(1, "normalize")
+        Traceback (most recent call last):
+        ...
+        safe_pilco.experiment.rules.FieldError: normalize: expected true or false
+    """
 
     def parse(self, value: Any, key: str) -> bool:
         if not isinstance(value, bool):
@@ -161,7 +203,17 @@ class Flag(Rule):
 @dataclass(frozen=True)
 class Text(Rule):
     """A string matching ``pattern`` (any non-empty string without one); ``message`` may name
-    the value as ``{value!r}``."""
+    the value as ``{value!r}``.
+
+    Example:
+        >>> rule = Text("expected a gymnasium id, got {value!r}", pattern=r"[A-Za-z/]+-v[0-9]+")
+        >>> rule.parse("SafePilco/LinearCars-v0", "env")
+        'SafePilco/LinearCars-v0'
+        >>> rule.parse("cars", "env")
+        Traceback (most recent call last):
+        ...
+        safe_pilco.experiment.rules.FieldError: env: expected a gymnasium id, got 'cars'
+    """
 
     message: str
     pattern: str | None = None
@@ -178,7 +230,16 @@ class Text(Rule):
 @dataclass(frozen=True)
 class Numbers(Rule):
     """A list of finite numbers, each accepted by ``each`` when given, at most ``limit`` long;
-    stored as a tuple of floats."""
+    stored as a tuple of floats.
+
+    Example:
+        >>> Numbers("expected positive numbers", each=Real("", gt=0.0)).parse([1, 2.5], "std")
+        (1.0, 2.5)
+        >>> Numbers("expected at most 2 numbers", limit=2).parse([1, 2, 3], "std")
+        Traceback (most recent call last):
+        ...
+        safe_pilco.experiment.rules.FieldError: std: expected at most 2 entries, got 3
+    """
 
     message: str
     each: Real | None = None
@@ -198,7 +259,18 @@ class Numbers(Rule):
 class Matrix(Rule):
     """A list of numbers (a diagonal) or a list of rows of numbers (of equal length when
     ``equal_rows``): at most :data:`MAX_DIM` rows, each at most as long. Stored as a tuple of
-    floats or a tuple of tuples."""
+    floats or a tuple of tuples.
+
+    Example:
+        >>> Matrix("expected a matrix").parse([1, 2], "weights")  # a diagonal
+        (1.0, 2.0)
+        >>> Matrix("expected a matrix").parse([[1, 0], [0, 2]], "weights")
+        ((1.0, 0.0), (0.0, 2.0))
+        >>> Matrix("expected rows of equal length", equal_rows=True).parse([[1], [1, 2]], "weights")
+        Traceback (most recent call last):
+        ...
+        safe_pilco.experiment.rules.FieldError: weights: expected rows of equal length
+    """
 
     message: str
     equal_rows: bool = False
@@ -222,7 +294,16 @@ class Matrix(Rule):
 
 @dataclass(frozen=True)
 class Indices(Rule):
-    """A list of non-negative integers (state indices), at most :data:`MAX_DIM` long."""
+    """A list of non-negative integers (state indices), at most :data:`MAX_DIM` long.
+
+    Example:
+        >>> Indices("expected state indices").parse([0, 2], "angle_dims")
+        (0, 2)
+        >>> Indices("expected state indices").parse([-1], "angle_dims")
+        Traceback (most recent call last):
+        ...
+        safe_pilco.experiment.rules.FieldError: angle_dims: expected state indices
+    """
 
     message: str
 
@@ -235,7 +316,14 @@ class Indices(Rule):
 
 @dataclass(frozen=True)
 class Table(Rule):
-    """A free-form table (keyword arguments), kept as a deep-copied dict."""
+    """A free-form table (keyword arguments), kept as a deep-copied dict.
+
+    Example:
+        >>> given = {"lr": [1, 2]}
+        >>> kept = Table().parse(given, "options")
+        >>> kept == given, kept["lr"] is given["lr"]  # a deep copy
+        (True, False)
+    """
 
     def parse(self, value: Any, key: str) -> dict[str, Any]:
         if not isinstance(value, dict):
@@ -247,7 +335,17 @@ class Table(Rule):
 class Tables(Rule):
     """A list of at most ``limit`` tables, each with a ``type`` among ``types`` and every list
     inside at most :data:`MAX_DIM` long (the rest of a table is checked where it is built, with
-    errors naming ``key[i].field``). Stored as a tuple of deep-copied dicts."""
+    errors naming ``key[i].field``). Stored as a tuple of deep-copied dicts.
+
+    Example:
+        >>> rule = Tables(("box", "ellipsoid"), limit=4)
+        >>> rule.parse([{"type": "box", "low": [0]}], "safety.constraints")
+        ({'type': 'box', 'low': [0]},)
+        >>> rule.parse([{"type": "ball"}], "safety.constraints")
+        Traceback (most recent call last):
+        ...
+        safe_pilco.experiment.rules.FieldError: safety.constraints[0].type: expected a table with type 'box' or 'ellipsoid'
+    """
 
     types: tuple[str, ...]
     limit: int
@@ -269,7 +367,16 @@ class Tables(Rule):
 
 def setting(default: Any, rule: Rule) -> Any:
     """A dataclass field with its default (lists become tuples, a dict is copied per instance)
-    and its :class:`Rule`."""
+    and its :class:`Rule`.
+
+    Example:
+        >>> @dataclass(frozen=True)
+        ... class Example(TableBase):
+        ...     horizon: int = setting(30, Int(1, 100))
+        ...     target: tuple = setting([0, 1], Numbers("expected numbers"))
+        >>> Example().target, Example(horizon=5).to_dict()  # lists stored as tuples, given as lists
+        ((0.0, 1.0), {'horizon': 5, 'target': [0.0, 1.0]})
+    """
     if isinstance(default, list):
         default = tuple(default)
     if isinstance(default, dict):
@@ -278,7 +385,18 @@ def setting(default: Any, rule: Rule) -> Any:
 
 
 def table(factory: type) -> Any:
-    """A dataclass field holding a nested table (its defaults by default)."""
+    """A dataclass field holding a nested table (its defaults by default).
+
+    Example:
+        >>> @dataclass(frozen=True)
+        ... class Inner(TableBase):
+        ...     n: int = setting(2, Int(1, 9))
+        >>> @dataclass(frozen=True)
+        ... class Outer(TableBase):
+        ...     inner: Inner = table(Inner)
+        >>> Outer().to_dict()
+        {'inner': {'n': 2}}
+    """
     return field(default_factory=factory, metadata={"table": factory})
 
 
@@ -286,7 +404,19 @@ def table(factory: type) -> Any:
 def check_fields(instance: Any) -> None:
     """Validate and normalise every field of a table by its rule (nested tables must be
     instances of their type); then the table's checks across fields. :class:`FieldError` names
-    the key relative to the table."""
+    the key relative to the table.
+
+    Example:
+        >>> @dataclass(frozen=True)
+        ... class Example(TableBase):
+        ...     rate: float = setting(1, Real("expected a positive number", gt=0.0))
+        >>> Example().rate  # normalised to a float on construction (check_fields)
+        1.0
+        >>> Example(rate=-1.0)
+        Traceback (most recent call last):
+        ...
+        safe_pilco.experiment.rules.FieldError: rate: expected a positive number
+    """
     for f in dataclasses.fields(instance):
         value = getattr(instance, f.name)
         if "table" in f.metadata:
@@ -336,7 +466,12 @@ def from_table(cls: type[T], table: Any) -> T:
 
 
 def plain(value: Any) -> Any:
-    """Tuples as lists, dicts deep-copied: the TOML form of a stored value."""
+    """Tuples as lists, dicts deep-copied: the TOML form of a stored value.
+
+    Example:
+        >>> plain(((1.0, 2.0), {"a": (3,)}))
+        [[1.0, 2.0], {'a': [3]}]
+    """
     if isinstance(value, tuple | list):
         return [plain(v) for v in value]
     if isinstance(value, dict):
@@ -346,7 +481,13 @@ def plain(value: Any) -> Any:
 
 class TableBase:
     """What every table type of the schema shares: validation on construction (by
-    :func:`check_fields`), ``to_dict``."""
+    :func:`check_fields`), ``to_dict``.
+
+    Example:
+        >>> from safe_pilco.experiment.schema import PolicyConfig
+        >>> PolicyConfig(maxiter=10).maxiter, isinstance(PolicyConfig(), TableBase)
+        (10, True)
+    """
 
     def __post_init__(self) -> None:
         check_fields(self)

@@ -72,11 +72,27 @@ METRIC_FIELDS = [
     "decision",
     "model_type",
     "interventions",
+    "sampled_risk",
+    "sampled_risk_bound",
+    "verify_samples",
+    "verify_confidence",
+    "monitor_exits",
+    "handovers",
+    "handover_step",
 ]
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically (temporary file in the same folder + ``os.replace``)."""
+    """Write ``data`` to ``path`` atomically (temporary file in the same folder + ``os.replace``).
+
+    Example:
+        >>> import tempfile
+        >>> with tempfile.TemporaryDirectory() as d:
+        ...     path = Path(d) / "a.bin"
+        ...     atomic_write_bytes(path, b"abc")
+        ...     path.read_bytes(), sorted(p.name for p in Path(d).iterdir())  # no temporary file left
+        (b'abc', ['a.bin'])
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
@@ -92,17 +108,41 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
 
 
 def atomic_write_text(path: Path, text: str) -> None:
+    """Write ``text`` (UTF-8) to ``path`` atomically (:func:`atomic_write_bytes`).
+
+    Example:
+        >>> import tempfile
+        >>> with tempfile.TemporaryDirectory() as d:
+        ...     atomic_write_text(Path(d) / "a.txt", "héllo")
+        ...     (Path(d) / "a.txt").read_text(encoding="utf-8")
+        'héllo'
+    """
     atomic_write_bytes(path, text.encode())
 
 
 def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
+    """The bytes of an ``.npz`` archive (uncompressed) holding ``arrays``.
+
+    Example:
+        >>> data = npz_bytes({"x": np.arange(3.0)})
+        >>> data[:2], sorted(np.load(io.BytesIO(data)).files)  # a zip archive
+        (b'PK', ['x'])
+    """
     buffer = io.BytesIO()
     np.savez(buffer, **{k: np.asarray(v) for k, v in arrays.items()})
     return buffer.getvalue()
 
 
 def atomic_write_npz(path: Path, arrays: dict[str, np.ndarray]) -> str:
-    """Write arrays as ``.npz`` atomically; returns the SHA-256 of the written bytes."""
+    """Write arrays as ``.npz`` atomically; returns the SHA-256 of the written bytes.
+
+    Example:
+        >>> import tempfile
+        >>> with tempfile.TemporaryDirectory() as d:
+        ...     digest = atomic_write_npz(Path(d) / "a.npz", {"x": np.eye(2)})
+        ...     digest == sha256(Path(d) / "a.npz"), load_npz(Path(d) / "a.npz")["x"].tolist()
+        (True, [[1.0, 0.0], [0.0, 1.0]])
+    """
     data = npz_bytes(arrays)
     atomic_write_bytes(path, data)
     return hashlib.sha256(data).hexdigest()
@@ -113,6 +153,17 @@ def load_npz(path: Path) -> dict[str, np.ndarray]:
 
     Pickled objects (object arrays) are refused, never unpickled. Raises :class:`ValueError`
     naming ``path`` when the file holds pickled objects or is not a readable ``.npz``.
+
+    Example:
+        >>> import tempfile
+        >>> with tempfile.TemporaryDirectory() as d:
+        ...     path = Path(d) / "bad.npz"
+        ...     np.savez(path, x=np.array([None], dtype=object))
+        ...     try:
+        ...         load_npz(path)
+        ...     except ValueError as error:
+        ...         print("refused:" in str(error), "pickled" in str(error))
+        True True
     """
     try:
         data = np.load(path, allow_pickle=False)
@@ -137,10 +188,26 @@ def load_npz(path: Path) -> dict[str, np.ndarray]:
 
 
 def sha256(path: Path) -> str:
+    """The SHA-256 (hex) of the file at ``path``.
+
+    Example:
+        >>> import tempfile
+        >>> with tempfile.TemporaryDirectory() as d:
+        ...     atomic_write_bytes(Path(d) / "e", b"")
+        ...     sha256(Path(d) / "e")[:16]  # of the empty string
+        'e3b0c44298fc1c14'
+    """
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def metrics_csv(rows: list[dict[str, Any]]) -> str:
+    """The text of ``metrics.csv``: the :data:`METRIC_FIELDS` columns, one row per dict (other keys left out, missing ones empty).
+
+    Example:
+        >>> text = metrics_csv([{"episode": 0, "kind": "random", "other": 1}])
+        >>> text.splitlines()[0].split(",")[:3], text.splitlines()[1][:10]
+        (['episode', 'kind', 'steps'], '0,random,,')
+    """
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=METRIC_FIELDS, extrasaction="ignore")
     writer.writeheader()
@@ -150,19 +217,65 @@ def metrics_csv(rows: list[dict[str, Any]]) -> str:
 
 
 def read_metrics(run_dir: Path) -> list[dict[str, str]]:
-    """The rows of ``metrics.csv`` as dicts of strings."""
+    """The rows of ``metrics.csv`` as dicts of strings.
+
+    Example:
+        >>> import tempfile
+        >>> with tempfile.TemporaryDirectory() as d:
+        ...     atomic_write_text(Path(d) / "metrics.csv", metrics_csv([{"episode": 3, "kind": "learned"}]))
+        ...     row, = read_metrics(Path(d))
+        ...     row["episode"], row["kind"], row["steps"]
+        ('3', 'learned', '')
+    """
     with open(run_dir / "metrics.csv", newline="") as fh:
         return list(csv.DictReader(fh))
 
 
+#: An episode index (``int``) or an array of them.
+EpisodeIndex = TypeVar("EpisodeIndex", int, np.ndarray)
+
+
+def learned_episode(index: EpisodeIndex, random_rollouts: int) -> EpisodeIndex:
+    """The learned-episode number of the ``metrics.csv`` episode ``index``: ``k = i − R + 1``.
+
+    ``metrics.csv`` and ``episodes/NNN.npz`` count every episode from 0, the ``R =
+    random_rollouts`` random rollouts included; people (the CLI, the sweep summaries, the figures
+    and the README) count *learned episodes*: ``k = 1`` is the first episode after the random
+    rollouts, and an iteration whose candidates were all rejected (nothing run) still counts.
+    The random rollouts get ``k = 1 − R, ..., 0``. Works elementwise on an integer array.
+
+    Example:
+        >>> learned_episode(5, random_rollouts=5)
+        1
+        >>> learned_episode(np.arange(4), random_rollouts=2).tolist()
+        [-1, 0, 1, 2]
+    """
+    if isinstance(random_rollouts, bool) or not isinstance(random_rollouts, int | np.integer):
+        raise TypeError(f"random_rollouts: expected an integer, got {random_rollouts!r}")
+    if random_rollouts < 0:
+        raise ValueError(f"random_rollouts: expected an integer >= 0, got {random_rollouts}")
+    return index - int(random_rollouts) + 1
+
+
 class RunDirectory:
-    """Paths and checkpoint I/O of one run directory."""
+    """Paths and checkpoint I/O of one run directory.
+
+    Example:
+        >>> import tempfile
+        >>> run = RunDirectory("runs/lc")
+        >>> run.config_path, run.episode_path(7), run.checkpoint_dir
+        (PosixPath('runs/lc/config.toml'), PosixPath('runs/lc/episodes/007.npz'), PosixPath('runs/lc/checkpoint'))
+        >>> with tempfile.TemporaryDirectory() as d:
+        ...     RunDirectory(d).read_checkpoint() is None  # no checkpoint yet
+        True
+    """
 
     def __init__(self, root: Path | str) -> None:
         self.root = Path(root)
 
     @property
     def config_path(self) -> Path:
+        """The run's saved configuration, ``ROOT/config.toml``."""
         return self.root / "config.toml"
 
     @property
@@ -180,6 +293,7 @@ class RunDirectory:
         return self.root / "checkpoint.new"
 
     def episode_path(self, index: int) -> Path:
+        """The arrays of episode ``index`` (from 0), ``ROOT/episodes/NNN.npz``."""
         return self.root / "episodes" / f"{index:03d}.npz"
 
     def read_config(self) -> ExperimentConfig:
@@ -188,6 +302,8 @@ class RunDirectory:
         earlier versions is dropped); :class:`~safe_pilco.errors.RunDirectoryError` when there is
         none, :class:`~safe_pilco.experiment.config.ConfigError` when it is invalid."""
         if not self.config_path.exists():
+            if self.root.is_dir():  # an owner that has just started has not written it yet
+                RunLock(self.root).check_free()
             raise RunDirectoryError(f"{self.root}: not a run directory (no config.toml)")
         return complete_config(read_toml(self.config_path))
 
@@ -303,7 +419,12 @@ READABLE_FORMATS = (2, 3)
 
 
 class CheckpointWarning(RuntimeWarning):
-    """A checkpoint generation failed verification and an older one is used instead."""
+    """A checkpoint generation failed verification and an older one is used instead.
+
+    Example:
+        >>> issubclass(CheckpointWarning, RuntimeWarning)
+        True
+    """
 
 
 def _fsync_dir(path: Path) -> None:
@@ -370,7 +491,14 @@ def _read_generation(folder: Path) -> tuple[dict[str, Any], dict[str, dict[str, 
 def first_difference(saved: Any, given: Any, prefix: str = "") -> tuple[str, Any, Any] | None:
     """The first key path (in ``saved``'s order) at which two configurations differ, with the
     saved and the given value; ``None`` when they are equal. Integers and floats of equal value
-    are equal (TOML writes ``1.0`` where a user may give ``1``)."""
+    are equal (TOML writes ``1.0`` where a user may give ``1``).
+
+    Example:
+        >>> first_difference({"horizon": 30, "cost": {"width": 1}}, {"horizon": 30.0, "cost": {"width": 2}})
+        ('cost.width', 1, 2)
+        >>> first_difference({"a": [1, 2]}, {"a": [1, 2]}) is None
+        True
+    """
     if isinstance(saved, dict) and isinstance(given, dict):
         for key in [*saved, *(k for k in given if k not in saved)]:
             path = f"{prefix}.{key}" if prefix else str(key)
@@ -416,6 +544,7 @@ class RunLock:
 
     @property
     def path(self) -> Path:
+        """The lock file, ``ROOT/owner.lock``."""
         return self.root / self.FILENAME
 
     def owner(self) -> str:
@@ -449,6 +578,7 @@ class RunLock:
         )
 
     def acquire(self) -> RunLock:
+        """Take the lock (never waits) and record this process's pid; :class:`~safe_pilco.errors.RunDirectoryError` when another process holds it."""
         if self._fd is not None:
             raise RuntimeError(f"{self.root}: this RunLock is held already")
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
@@ -465,6 +595,7 @@ class RunLock:
         return self
 
     def release(self) -> None:
+        """Give the lock back (nothing happens when it is not held)."""
         if self._fd is not None:
             fd, self._fd = self._fd, None
             os.close(fd)  # closing the descriptor releases the flock

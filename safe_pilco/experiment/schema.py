@@ -212,6 +212,16 @@ class SafetyConfig(TableBase):
     or ``{type = "circle", center = [...], radius = 1.0, dims = [...]}``; its fields are checked
     where it is built (:func:`safe_pilco.experiment.builders.build_constraints`).
 
+    ``verify = "samples"`` adds sampled verification to the rule (with ``enabled``; see
+    docs/safety-verification.md): a candidate is run only when the Clopper–Pearson upper bound
+    (at ``verify_confidence``) of the violation rate of ``verify_samples`` trajectories drawn
+    from the exact GP posterior is below ``threshold`` too. ``monitor`` watches every learned
+    episode (:mod:`safe_pilco.safety.monitor`): the squared Mahalanobis distance of the realised
+    state from the predicted Gaussian on ``monitor_dims`` (empty: the constrained coordinates)
+    against the χ² quantile at ``monitor_confidence``; on leaving that tube it does what it
+    says: ``"record"``, ``"zero"`` (zero action), ``"filter"`` (the ``[filter]`` safety filter),
+    ``"controller"`` (``u = clip(-monitor_gain (x - monitor_reference))``) or ``"stop"``.
+
     Example:
         >>> SafetyConfig(enabled=True, constraints=[{"type": "halfspace", "a": [1.0], "b": 0.0}]).penalty
         1.0
@@ -233,10 +243,47 @@ class SafetyConfig(TableBase):
     increase: float = setting(1.5, Real("expected > 1", gt=1))
     decrease: float = setting(0.75, Real("expected in (0, 1]", gt=0, le=1))
     relax_below: float = setting(0.25, Real("expected in (0, 1]", gt=0, le=1))
+    verify: str = setting("none", Choice(("none", "samples")))
+    # trajectories per check: the sampler holds S·D·J·(E + 2) doubles (J = 256 features), e.g.
+    # 4 GB at S = 1e5, D = 4, E = 5; a zero-violation bound at S = 1e5 is already 3e-5
+    verify_samples: int = setting(1000, Int(1, 100_000))
+    verify_confidence: float = setting(0.95, Real("expected 0 < confidence < 1", gt=0, lt=1))
+    monitor: str = setting("off", Choice(("off", "record", "zero", "filter", "controller", "stop")))
+    monitor_confidence: float = setting(0.999, Real("expected 0 < confidence < 1", gt=0, lt=1))
+    monitor_dims: tuple[int, ...] = setting(
+        [], Indices("expected a list of state indices (empty: the constrained coordinates)")
+    )
+    monitor_gain: tuple[Any, ...] = setting(
+        [],
+        Matrix(
+            "expected a list of rows of numbers, one row per action (the gain K of "
+            "u = -K (x - monitor_reference))",
+            equal_rows=True,
+        ),
+    )
+    monitor_reference: tuple[float, ...] = setting(
+        [], Numbers("expected a list of numbers, one per state coordinate (empty: zeros)")
+    )
 
     def _check_across(self) -> None:
         if self.enabled and not self.constraints:
             raise FieldError("constraints", "expected at least one constraint when safety.enabled")
+        if self.monitor != "off" and not (self.monitor_dims or self.constraints):
+            raise FieldError(
+                "monitor_dims",
+                "expected state indices to monitor: without constraints there are no "
+                "constrained coordinates to default to",
+            )
+        if self.monitor == "controller" and not self.monitor_gain:
+            raise FieldError(
+                "monitor_gain",
+                "expected the backup controller's gain (one row per action) when "
+                "safety.monitor = 'controller'",
+            )
+        if self.monitor_gain and not isinstance(self.monitor_gain[0], tuple):
+            raise FieldError(
+                "monitor_gain", "expected a list of rows of numbers, one row per action"
+            )
 
 
 @dataclass(frozen=True)
@@ -362,6 +409,46 @@ class ExperimentConfig(TableBase):
                 "mpc.enabled", "GP-MPC tracks cost.target on the state: expected cost.on = 'state'"
             )
         self._check_data_size()
+        self._check_safety_layers()
+
+    def _check_safety_layers(self) -> None:
+        """``safety.verify`` and ``safety.monitor`` against the rest of the configuration."""
+        safety = self.safety
+        if safety.monitor != "off" and self.mpc.enabled:
+            raise FieldError(
+                "safety.monitor",
+                "the monitor compares a policy's episode with its predicted trajectory; GP-MPC "
+                "episodes (mpc.enabled) have none: expected 'off'",
+            )
+        if safety.monitor == "filter" and self.filter.enabled:
+            raise FieldError(
+                "safety.monitor",
+                "'filter' hands over to the [filter] safety filter, which filter.enabled already "
+                "applies at every step: expected another action, or filter.enabled = false",
+            )
+        if safety.monitor == "filter" and not safety.constraints:
+            raise FieldError(
+                "safety.constraints",
+                "expected at least one constraint when safety.monitor = 'filter'",
+            )
+        if safety.verify != "samples" or not safety.enabled or self.mpc.enabled:
+            return
+        total = self.horizon * (self.random_rollouts + self.iterations)
+        n = min(self.model.max_data, total) if self.model.max_data else total
+        kind = self.model.type
+        if kind == "sparse" or (kind == "auto" and n > self.model.sparse_above):
+            why = (
+                "model.type = 'sparse'"
+                if kind == "sparse"
+                else f"model.type = 'auto' turns sparse above model.sparse_above = "
+                f"{self.model.sparse_above} transitions and the GP may be fitted to {n}"
+            )
+            raise FieldError(
+                "safety.verify",
+                f"'samples' draws functions from the exact GP posterior, but {why}: expected "
+                "model.type = 'exact' (or a larger model.sparse_above, or a smaller "
+                "model.max_data), or safety.verify = 'none'",
+            )
 
     def _check_data_size(self) -> None:
         """Bound the data the run records and the GP is fitted to (not any one key's bound).

@@ -77,6 +77,16 @@ def se_log_evidence(
 
     Returns:
         ``(..., D)`` log evidence per output.
+
+    Example:
+        >>> import math, torch
+        >>> X, Y = torch.zeros(1, 1, dtype=torch.float64), torch.tensor([[2.0, 1.0]], dtype=torch.float64)
+        >>> log_ell, log_sf2 = torch.zeros(2, 1, dtype=torch.float64), torch.zeros(2, dtype=torch.float64)
+        >>> noise = torch.tensor([0.5, 0.5], dtype=torch.float64)
+        >>> lml = se_log_evidence(X, Y, log_ell, log_sf2, noise)  # n = 1: y_a ~ N(0, σ²_f + σ²)
+        >>> exact = [-0.5 * (y * y / 1.5 + math.log(2 * math.pi * 1.5)) for y in (2.0, 1.0)]
+        >>> bool(torch.allclose(lml, torch.tensor(exact, dtype=torch.float64)))
+        True
     """
     _check_shapes(X, Y, log_lengthscales, log_signal_variance, noise_variance)
     return _SELogEvidence.apply(X, Y, log_lengthscales, log_signal_variance, noise_variance, name)
@@ -181,6 +191,17 @@ def fitc_log_evidence(
 
     Returns:
         ``(D,)`` log evidence per output.
+
+    Example:
+        >>> import torch
+        >>> X = torch.linspace(-1, 1, 4, dtype=torch.float64)[:, None]
+        >>> Y, noise = torch.cos(X), torch.tensor([0.01], dtype=torch.float64)
+        >>> log_ell, log_sf2 = torch.zeros(1, 1, dtype=torch.float64), torch.zeros(1, dtype=torch.float64)
+        >>> def composed():  # the fallback with jitter, not needed here
+        ...     raise AssertionError("no jitter needed")
+        >>> fitc = fitc_log_evidence(X, Y, X, log_ell, log_sf2, noise, 0.0, composed)
+        >>> bool(torch.allclose(fitc, se_log_evidence(X, Y, log_ell, log_sf2, noise)))  # Z = X: exact
+        True
     """
     if log_lengthscales.dim() != 2:
         raise ValueError(

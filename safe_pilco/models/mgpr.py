@@ -1,4 +1,19 @@
-"""Multi-output exact GP regression with SE-ARD kernels (``MGPR``)."""
+"""Multi-output exact GP regression with SE-ARD kernels (``MGPR``).
+
+``D`` independent GPs share the training inputs ``X: (n, E)``; output ``a`` has targets
+``Y[:, a]``, the kernel ``k_a(x, x') = σ²_{f,a} exp(-½ (x - x')ᵀ diag(ℓ_a)⁻² (x - x'))`` and
+the noise variance ``σ²_{n,a}``. The posterior of the latent ``f_a`` at a test input ``x`` is
+``μ_a(x) = k_a(x, X) β_a`` with ``β_a = (K_a + σ²_{n,a} I)⁻¹ y_a`` and
+``σ²_a(x) = σ²_{f,a} - k_a(x, X) (K_a + σ²_{n,a} I)⁻¹ k_a(X, x)``; at a Gaussian input the
+moments are matched exactly (:func:`~safe_pilco.moments.se.se_moment_match`).
+
+Naming: ``E`` inputs and ``D`` outputs, because in PILCO the outputs are the ``D`` state
+coordinates (their increments) and the inputs ``[x, u]``. pilco-matlab's ``gp0``/``gp1``/
+``gpr`` name the same sizes the other way round (``D`` inputs, ``E`` outputs). Its
+hyperparameters ``hyp: (E + 2, D)`` (in safe_pilco's names) are log standard deviations,
+``[log ℓ; log σ_f; log σ_n]`` per output, where safe_pilco takes ``ℓ``, ``σ²_f`` and ``σ²_n``:
+:meth:`MGPR.from_pilco_matlab` and :meth:`MGPR.pilco_matlab_hyp` convert (``docs/porting.md``).
+"""
 
 from __future__ import annotations
 
@@ -10,6 +25,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
+from .. import progress
 from .._validation import (
     as_tensor,
     check_exact_dims,
@@ -50,7 +66,19 @@ class FitResult:
         log_marginal_likelihood: ``(D,)`` final log evidence ``log p(y_a | X, θ_a)`` per output.
         objective: ``(restarts, D)`` penalised negative log evidence reached by each restart.
         best_restart: ``(D,)`` index of the restart kept for each output.
-        lengthscales, signal_variance, noise_variance: the kept hyperparameters.
+        lengthscales, signal_variance, noise_variance: the kept hyperparameters, ``(D, E)``,
+            ``(D,)``, ``(D,)``.
+        seconds: wall time of the fit; messages: notes on restarts that failed or rolled back.
+
+    Example:
+        >>> import torch
+        >>> X = torch.linspace(-2, 2, 8, dtype=torch.float64)[:, None]
+        >>> gp = MGPR(X, torch.sin(X))
+        >>> result = gp.fit(restarts=2, maxiter=5, seed=0)
+        >>> tuple(result.objective.shape), tuple(result.best_restart.shape)  # (restarts, D), (D,)
+        ((2, 1), (1,))
+        >>> bool(torch.equal(result.noise_variance, gp.noise_variance.detach()))  # what was kept
+        True
     """
 
     log_marginal_likelihood: Tensor
@@ -87,7 +115,23 @@ class MGPR(nn.Module):
         signal_variance: ``(D,)``, default: the target variances.
         noise_variance: ``(D,)``, default: 1 % of the target variances (at least twice the floor).
         noise_floor: lower bound on every noise variance (kept during fitting; avoids the
-            Cholesky failures of a collapsing noise level).
+            Cholesky failures of a collapsing noise level). A noise variance must exceed it:
+            the default ``1e-6`` rejects a noise standard deviation ``σ_n <= 1e-3`` (pass a
+            smaller ``noise_floor`` for such a fixed noise).
+
+    Example:
+        >>> import math, torch
+        >>> one = torch.ones(1, 1, dtype=torch.float64)  # one training point x = 0, y = 1
+        >>> gp = MGPR(0 * one, one, lengthscales=[1.0], signal_variance=1.0, noise_variance=0.01)
+        >>> mean, var = gp.predict(one)  # at x = 1: k = e^{-½}
+        >>> abs(mean.item() - math.exp(-0.5) / 1.01) < 1e-15, abs(var.item() - (1 - math.exp(-1) / 1.01)) < 1e-15
+        (True, True)
+        >>> MGPR(0 * one, one, noise_variance=1e-6)  # σ_n = 1e-3 is at the default floor
+        Traceback (most recent call last):
+        ...
+        ValueError: noise_variance: expected values > noise_floor = 1e-06, got min 1e-06 (pass a smaller noise_floor to allow it)
+        >>> round(MGPR(0 * one, one, noise_variance=1e-6, noise_floor=1e-8).noise_variance.item(), 15)
+        1e-06
 
     Hyperparameters are stored as unconstrained logs (``noise = floor + exp(raw)``) so they stay
     positive. ``predict`` and ``moment_match`` treat the data and hyperparameters as constants
@@ -128,6 +172,75 @@ class MGPR(nn.Module):
         self._cache_key: tuple | None = None
         self._cache: tuple[SETerms, Tensor] | None = None
 
+    @classmethod
+    def from_pilco_matlab(cls, X: Tensor, Y: Tensor, hyp: Tensor, **kwargs: object) -> MGPR:
+        """A GP with pilco-matlab's log-hyperparameters (``dynmodel.hyp``).
+
+        ``hyp: (E + 2, D)``, one column per output, ``[log ℓ_1 … log ℓ_E; log σ_f; log σ_n]``
+        (log standard deviations; a vector ``(E + 2,)`` when ``D = 1``), becomes
+        ``lengthscales = exp(hyp[:E])ᵀ: (D, E)``, ``signal_variance = exp(2 hyp[E])`` and
+        ``noise_variance = exp(2 hyp[E + 1])``. Without a ``noise_floor`` keyword the floor is
+        the default ``1e-6``, lowered to half the smallest noise variance where that is smaller
+        (pilco-matlab has no floor). Further keyword arguments go to the constructor (e.g.
+        ``num_inducing`` for :class:`~safe_pilco.models.SparseMGPR`).
+
+        Example:
+            >>> import math, torch
+            >>> X, Y = torch.zeros(1, 2, dtype=torch.float64), torch.ones(1, 1, dtype=torch.float64)
+            >>> hyp = torch.log(torch.tensor([0.5, 2.0, 3.0, 1e-4], dtype=torch.float64))
+            >>> gp = MGPR.from_pilco_matlab(X, Y, hyp)
+            >>> gp.lengthscales.tolist(), round(gp.signal_variance.item(), 12), gp.noise_variance.item() < 1.1e-8
+            ([[0.5, 2.0]], 9.0, True)
+            >>> bool(torch.allclose(gp.pilco_matlab_hyp()[:, 0], hyp))  # and back
+            True
+        """
+        x = as_tensor(X, "X")
+        y = as_tensor(Y, "Y", dtype=x.dtype)
+        if x.dim() != 2 or y.dim() != 2:
+            raise ValueError(
+                f"X {tuple(x.shape)}, Y {tuple(y.shape)}: expected shapes (n, E) and (n, D)"
+            )
+        E, D = x.shape[1], y.shape[1]
+        h = as_tensor(hyp, "hyp", dtype=x.dtype, device=x.device)
+        if h.dim() == 1 and D == 1:
+            h = h[:, None]
+        if tuple(h.shape) != (E + 2, D):
+            raise ValueError(
+                f"hyp: expected shape (E + 2, D) = ({E + 2}, {D}) (log lengthscales, log signal "
+                f"std, log noise std per output), got {tuple(h.shape)}"
+            )
+        check_finite(h, "hyp")
+        noise = (2.0 * h[E + 1]).exp()
+        if kwargs.get("noise_floor") is None:
+            kwargs["noise_floor"] = min(1e-6, 0.5 * float(noise.min()))
+        return cls(
+            x,
+            y,
+            lengthscales=h[:E].T.exp(),
+            signal_variance=(2.0 * h[E]).exp(),
+            noise_variance=noise,
+            **kwargs,  # type: ignore[arg-type]
+        )
+
+    def pilco_matlab_hyp(self) -> Tensor:
+        """The hyperparameters as pilco-matlab's ``hyp: (E + 2, D)``: ``[log ℓ; log σ_f;
+        log σ_n]`` per output column (detached; the inverse of :meth:`from_pilco_matlab`).
+
+        Example:
+            >>> import torch
+            >>> gp = MGPR(torch.zeros(3, 2, dtype=torch.float64), torch.zeros(3, 1, dtype=torch.float64))
+            >>> tuple(gp.pilco_matlab_hyp().shape)  # E = 2 inputs, D = 1 output
+            (4, 1)
+        """
+        with torch.no_grad():
+            return torch.cat(
+                [
+                    self.lengthscales.T,
+                    self.signal_variance.sqrt()[None],
+                    self.noise_variance.sqrt()[None],
+                ]
+            ).log()
+
     # ----------------------------------------------------------------------------------- data
     def _checked_data(self, X: object, Y: object) -> tuple[Tensor, Tensor]:
         X = as_tensor(X, "X")
@@ -151,7 +264,8 @@ class MGPR(nn.Module):
         return X.detach().clone(), Y.detach().clone()
 
     def set_data(self, X: Tensor, Y: Tensor) -> None:
-        """Replace the training data (``X: (n, E)``, ``Y: (n, D)`` with the same E and D)."""
+        """Replace the training data (``X: (n, E)``, ``Y: (n, D)`` with the same E and D; ``n``
+        may change). The hyperparameters are kept; the cached factorisation is rebuilt."""
         X, Y = self._checked_data(X, Y)
         if X.shape[1] != self.input_dim or Y.shape[1] != self.output_dim:
             raise ValueError(
@@ -174,14 +288,17 @@ class MGPR(nn.Module):
 
     @property
     def num_data(self) -> int:
+        """``n``, the number of training pairs."""
         return self._X.shape[0]
 
     @property
     def input_dim(self) -> int:
+        """``E``, the input dimension (pilco-matlab's ``D``)."""
         return self._X.shape[1]
 
     @property
     def output_dim(self) -> int:
+        """``D``, the number of outputs (pilco-matlab's ``E``)."""
         return self._Y.shape[1]
 
     # ------------------------------------------------------------------------ hyperparameters
@@ -373,9 +490,21 @@ class MGPR(nn.Module):
 
         Returns:
             mean_f: ``(..., D)``; cov_f: ``(..., D, D)`` (latent f, no observation noise);
-            cross_cov: ``(..., E, D)`` ``Cov[x̃, f(x̃)]`` (not premultiplied by ``cov⁻¹``).
+            cross_cov: ``(..., E, D)`` ``Cov[x̃, f(x̃)]`` (not premultiplied by ``cov⁻¹``:
+            pilco-matlab's ``gp0`` returns ``V = cov⁻¹ Cov[x̃, f(x̃)]`` instead).
 
         See :func:`safe_pilco.moments.se.se_moment_match` for the formulas and steps.
+
+        Example:
+            >>> import math, torch
+            >>> one = torch.ones(1, 1, dtype=torch.float64)  # one training point x = 0, y = 1
+            >>> gp = MGPR(0 * one, one, lengthscales=[1.0], signal_variance=1.0, noise_variance=0.01)
+            >>> m, s = 1.0, 0.5  # E[f] = β σ²_f (1 + s/ℓ²)^{-½} exp(-½ m² / (s + ℓ²))
+            >>> mean_f, cov_f, cross = gp.moment_match(m * one[0], s * one)
+            >>> abs(mean_f.item() - math.exp(-0.5 / 1.5) / math.sqrt(1.5) / 1.01) < 1e-14
+            True
+            >>> abs(cross.item() - s * (0 - m) / (s + 1) * mean_f.item()) < 1e-14  # S (S + Λ)⁻¹ Σ β q ν
+            True
         """
         E = self.input_dim
         mean = as_tensor(mean, "mean", dtype=self._X.dtype, device=self._X.device)
@@ -389,7 +518,16 @@ class MGPR(nn.Module):
 
     # ------------------------------------------------------------------------------ learning
     def log_marginal_likelihood(self) -> Tensor:
-        """``(D,)`` log evidence ``log p(y_a | X, θ_a)`` (differentiable in the hyperparameters)."""
+        """``(D,)`` log evidence ``log p(y_a | X, θ_a) = -½ y_aᵀ (K_a + σ²_{n,a} I)⁻¹ y_a
+        - ½ log|K_a + σ²_{n,a} I| - n/2 log 2π`` (differentiable in the hyperparameters).
+
+        Example:
+            >>> import math, torch
+            >>> one = torch.ones(1, 1, dtype=torch.float64)  # n = 1: y ~ N(0, σ²_f + σ²_n)
+            >>> gp = MGPR(0 * one, 2 * one, signal_variance=1.0, noise_variance=0.5)
+            >>> abs(gp.log_marginal_likelihood().item() + 0.5 * (4 / 1.5 + math.log(2 * math.pi * 1.5))) < 1e-14
+            True
+        """
         return self._log_evidence(*self._raw_parameters())
 
     def _log_evidence(self, log_ell: Tensor, log_sf2: Tensor, raw_noise: Tensor) -> Tensor:
@@ -425,6 +563,11 @@ class MGPR(nn.Module):
         outputs jointly; since the outputs are independent, the best restart is then chosen for
         each output separately, and copies of its values are written back.
 
+        Progress (restart, evaluations, objective, ``-log evidence`` summed over the outputs,
+        elapsed time; a final line with the log evidence returned) goes to the reporter of
+        :mod:`safe_pilco.progress`: nothing unless the caller sets one (``with
+        safe_pilco.progress.reporting("auto"):``), as the ``safe-pilco`` command does.
+
         Returns:
             :class:`FitResult` with the final log evidence per output (also logged).
         """
@@ -448,50 +591,63 @@ class MGPR(nn.Module):
             obj = -self._log_evidence(*params)
             return obj + self._curb(*params[:3], log_x_std) if curb else obj
 
+        shown_nll = [math.inf]  # -log evidence (summed over the outputs) at the last evaluation
+
         def evaluate(point: list[Tensor], with_grad: bool) -> Evaluation:
             params = [t.detach().clone().requires_grad_(with_grad) for t in point]
             try:
-                total = penalised(params).sum()
+                nll = -self._log_evidence(*params)
+                total = (nll + self._curb(*params[:3], log_x_std) if curb else nll).sum()
             except NumericalError:
+                shown_nll[0] = math.inf
                 return None  # e.g. a trial point whose kernel matrix is not PD
+            shown_nll[0] = float(nll.detach().sum())
             if not (with_grad and bool(torch.isfinite(total))):
                 return total.detach(), None
             return total.detach(), list(torch.autograd.grad(total, params))
 
         options = {**_FIT_LBFGS, "max_iter": maxiter}
-        for r in range(restarts):
-            if r == 0:
-                init = current
-            else:
-                init = [
-                    d + 0.5 * torch.randn(d.shape, generator=gen, dtype=d.dtype).to(d)
-                    for d in defaults
-                ] + self._restart_extra_parameters(gen)
-            point = [t.detach().clone() for t in init]
-            try:
-                run = minimize_lbfgs(init, evaluate, **options)
-                point = run.point
-                if run.rolled_back:
-                    messages.append(f"restart {r}: rolled back to the last finite point")
-                with torch.no_grad():
-                    obj = penalised(point)
-            except (NumericalError, RuntimeError) as exc:
-                messages.append(f"restart {r} failed: {exc}")
-                obj = torch.full((self.output_dim,), math.inf, dtype=X.dtype, device=X.device)
-            obj = torch.where(torch.isfinite(obj), obj, torch.full_like(obj, math.inf))
-            candidates.append(point)
-            objectives.append(obj.detach())
-            if verbose:
-                print(f"  GP restart {r}: objective per output {obj.tolist()}")
-        objective = torch.stack(objectives)  # (R, D)
-        if not bool(torch.isfinite(objective.min(0).values).all()):
-            raise NumericalError(
-                "MGPR.fit: every restart failed for some output: " + "; ".join(messages)
+        task = progress.task(f"GP fit (n = {X.shape[0]}, {self.output_dim} outputs)")
+        shown = progress.OptimizerProgress(
+            task, restarts, extra=lambda: {"neg_log_evidence": shown_nll[0]}
+        )
+        with task:  # silent unless a reporter is set (safe_pilco.progress)
+            for r in range(restarts):
+                if r == 0:
+                    init = current
+                else:
+                    init = [
+                        d + 0.5 * torch.randn(d.shape, generator=gen, dtype=d.dtype).to(d)
+                        for d in defaults
+                    ] + self._restart_extra_parameters(gen)
+                point = [t.detach().clone() for t in init]
+                try:
+                    run = minimize_lbfgs(init, evaluate, monitor=shown.monitor(r), **options)
+                    point = run.point
+                    if run.rolled_back:
+                        messages.append(f"restart {r}: rolled back to the last finite point")
+                    with torch.no_grad():
+                        obj = penalised(point)
+                except (NumericalError, RuntimeError) as exc:
+                    messages.append(f"restart {r} failed: {exc}")
+                    obj = torch.full((self.output_dim,), math.inf, dtype=X.dtype, device=X.device)
+                obj = torch.where(torch.isfinite(obj), obj, torch.full_like(obj, math.inf))
+                candidates.append(point)
+                objectives.append(obj.detach())
+                if verbose:
+                    print(f"  GP restart {r}: objective per output {obj.tolist()}")
+            objective = torch.stack(objectives)  # (R, D)
+            if not bool(torch.isfinite(objective.min(0).values).all()):
+                raise NumericalError(
+                    "MGPR.fit: every restart failed for some output: " + "; ".join(messages)
+                )
+            best = self._keep_best(objective, candidates)
+            self._cache_key = None
+            with torch.no_grad():
+                lml = self.log_marginal_likelihood().detach()
+            task.finish(
+                restarts=restarts, evaluations=shown.evaluations, log_evidence=float(lml.sum())
             )
-        best = self._keep_best(objective, candidates)
-        self._cache_key = None
-        with torch.no_grad():
-            lml = self.log_marginal_likelihood().detach()
         result = FitResult(
             log_marginal_likelihood=lml,
             objective=objective,

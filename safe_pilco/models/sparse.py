@@ -56,6 +56,20 @@ class SparseMGPR(MGPR):
 
     ``predict``, ``moment_match``, ``fit``, ``set_data`` and ``log_marginal_likelihood`` follow
     :class:`MGPR`'s contract (``log_marginal_likelihood`` is the FITC evidence).
+
+    Example:
+        >>> import torch
+        >>> X = torch.linspace(-2, 2, 6, dtype=torch.float64)[:, None]
+        >>> hyp = dict(lengthscales=[0.7], signal_variance=1.0, noise_variance=0.01)
+        >>> exact = MGPR(X, torch.sin(X), **hyp)
+        >>> fitc = SparseMGPR(X, torch.sin(X), inducing=X, jitter=0.0, **hyp)  # Z = X: exact
+        >>> x = torch.tensor([[0.3], [1.7]], dtype=torch.float64)
+        >>> all(bool(torch.allclose(a, b)) for a, b in zip(fitc.predict(x), exact.predict(x)))
+        True
+        >>> bool(torch.allclose(fitc.log_marginal_likelihood(), exact.log_marginal_likelihood()))
+        True
+        >>> SparseMGPR(X, torch.sin(X), num_inducing=3).inducing.shape  # a subset of the rows of X
+        torch.Size([3, 1])
     """
 
     def __init__(
@@ -107,6 +121,7 @@ class SparseMGPR(MGPR):
 
     @property
     def num_inducing(self) -> int:
+        """``M``, the number of inducing inputs."""
         return self._inducing.shape[0]
 
     # -------------------------------------------------------------------------- FITC algebra

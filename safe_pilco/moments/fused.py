@@ -25,7 +25,10 @@ build can be killed. The first-use build is therefore made safe as follows (see
   exits or dies, so there is no timeout and no age heuristic: a process that finds it held
   waits, passively and for as long as the build takes, after saying once (through the logger,
   and through ``say`` when called by :func:`load_announced`) ``waiting for process <pid> to
-  finish building the fused kernel in <root>/<name>``.
+  finish building the fused kernel in <root>/<name>``. The wait and the compiler's run are
+  also shown as progress (:mod:`safe_pilco.progress`: a live line with the elapsed time on a
+  terminal, a line every ~10 s in a log) where a reporter is set, as the ``safe-pilco``
+  command does.
 * **Temporary folder, atomic move.** The holder compiles into a fresh private folder
   ``<root>/<name>.building-XXXXXXXX`` (in a child Python process running torch's builder) and,
   only once that succeeded, renames the folder to ``<root>/<name>`` (one ``rename``). So
@@ -65,6 +68,7 @@ from typing import TypeVar
 import torch
 from torch import Tensor
 
+from .. import progress as _progress
 from .. import settings as _settings
 from ..errors import KernelUnavailable
 
@@ -337,7 +341,10 @@ def _build_lock(build_dir: Path, say: Callable[[str], None] | None = None) -> It
                     f"waiting for {waited_for} to finish building the fused kernel in {build_dir}",
                     say,
                 )
-                fcntl.flock(fd, fcntl.LOCK_EX)
+                label = f"waiting for {waited_for}'s build of the fused kernel"
+                with _progress.task(label, heartbeat=True) as shown:
+                    fcntl.flock(fd, fcntl.LOCK_EX)
+                    shown.finish(quiet=say is not None)  # then load_announced says how long
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         try:
@@ -400,7 +407,11 @@ def _build_locked(
             if waited_for is not None:
                 _say(f"{waited_for} left no finished build; building it here", say)
             _remove_leftovers(build_dir)
-            _compile_into_place(build_dir, compile_fn)
+            # A live line (spinner, elapsed) on a terminal, a line every ~10 s in a log; the
+            # final line only where load_announced does not say how long it took.
+            with _progress.task("compiling the fused kernel", heartbeat=True) as shown:
+                _compile_into_place(build_dir, compile_fn)
+                shown.finish(quiet=say is not None)
         else:
             (build_dir / "lock").unlink(missing_ok=True)  # torch's, stale by construction
         return load_fn(_library_path(build_dir))

@@ -57,6 +57,14 @@ def gp0(
            ``R = S (Λ_a⁻¹ + Λ_b⁻¹) + I`` and ``z = Λ_a⁻¹ ν_i + Λ_b⁻¹ ν_j``;
            ``E[f_a f_b] = β_aᵀ Q_ab β_b`` (plus ``σ²_{f,a} - tr((K_a + σ²_{n,a} I)⁻¹ Q_aa)`` on
            the diagonal when ``latent``); ``cov = E[f fᵀ] - mean meanᵀ``.
+
+    Example:
+        >>> import math, torch
+        >>> t = lambda v: torch.tensor(v, dtype=torch.float64)
+        >>> X, Y = t([[0.0]]), t([[1.0]])  # one training point, ℓ = 1, σ²_f = 1, σ²_n = 0.01
+        >>> mean, cov, cross = gp0(X, Y, t([[1.0]]), t([1.0]), t([0.01]), t([1.0]), t([[0.5]]))
+        >>> abs(mean.item() - math.exp(-0.5 / 1.5) / math.sqrt(1.5) / 1.01) < 1e-15
+        True
     """
     n, E = X.shape
     D = Y.shape[1]
@@ -126,6 +134,13 @@ def gsin(m: Tensor, S: Tensor, e: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     Steps: ``E[sin u_a] = exp(-S_aa/2) sin m_a``;
     ``E[sin u_a sin u_b] = ½ (E[cos(u_a - u_b)] - E[cos(u_a + u_b)])``;
     ``Cov[u, sin u_a] = S_{:,a} exp(-S_aa/2) cos m_a`` (Stein's lemma).
+
+    Example:
+        >>> import math, torch
+        >>> t = lambda v: torch.tensor(v, dtype=torch.float64)
+        >>> mean, cov, cross = gsin(t([0.0]), t([[0.5]]), t([1.0]))
+        >>> mean.item(), abs(cov.item() - (1 - math.exp(-1.0)) / 2) < 1e-15  # sin is odd
+        (0.0, True)
     """
     F = m.shape[0]
     unit = torch.eye(F, dtype=m.dtype)
@@ -155,6 +170,14 @@ def gtrig(m: Tensor, S: Tensor, angle_dims: Sequence[int]) -> tuple[Tensor, Tens
     products of two trigonometric features are sums of ``cos``/``sin`` of ``(w₁ ± w₂)ᵀx``,
     whose expectations are ``exp(-½ wᵀSw) (cos, sin)(wᵀm)``; a state coordinate times a
     trigonometric feature follows from Stein's lemma, ``E[x g(x)] = m E[g] + S E[∇g]``.
+
+    Example:
+        >>> import math, torch
+        >>> t = lambda v: torch.tensor(v, dtype=torch.float64)
+        >>> mean, cov, cross = gtrig(t([1.0]), t([[0.4]]), [0])  # φ = [θ, sin θ, cos θ]
+        >>> damp = math.exp(-0.2)
+        >>> bool(torch.allclose(mean, t([1.0, damp * math.sin(1.0), damp * math.cos(1.0)])))
+        True
     """
     D = m.shape[0]
     unit = torch.eye(D, dtype=m.dtype)

@@ -172,6 +172,16 @@ def exp_bilinear_sum(
     ``(..., Pd, n, m)`` applies to the first ``Pd <= P`` pairs (``None``: no such term; ``M`` is
     treated as a constant). Returns ``(..., P)``. Memory is bounded by :data:`BLOCK_BYTES` per
     block of rows plus ``O(P (n + m) k)`` for the Jacobians.
+
+    Example:
+        >>> import torch
+        >>> g = torch.Generator().manual_seed(0)
+        >>> U, V = torch.randn(1, 3, 2, generator=g, dtype=torch.float64), torch.randn(1, 4, 2, generator=g, dtype=torch.float64)
+        >>> s, ba, bb = torch.randn(1, 4, generator=g, dtype=torch.float64), torch.randn(1, 3, generator=g, dtype=torch.float64), torch.randn(1, 4, generator=g, dtype=torch.float64)
+        >>> M = torch.randn(1, 3, 4, generator=g, dtype=torch.float64)
+        >>> direct = ((ba[0, :, None] * bb[0] - M[0]) * torch.exp(U[0] @ V[0].T + s[0])).sum()
+        >>> bool(torch.allclose(exp_bilinear_sum(U, V, s, ba, bb, M), direct))
+        True
     """
     lead = torch.broadcast_shapes(
         U.shape[:-3], V.shape[:-3], s.shape[:-2], beta_a.shape[:-2], beta_b.shape[:-2]
@@ -221,7 +231,14 @@ class _SPDInverseLogdet(torch.autograd.Function):
 def spd_inverse_logdet(A: Tensor) -> tuple[Tensor, Tensor]:
     """Inverse ``(..., E, E)`` and log-determinant ``(...)`` of SPD ``A: (..., E, E)``.
 
-    The gradient is taken with respect to a symmetric ``A`` (the symmetrised gradient).
+    From one Cholesky factor ``A = L Lᵀ``: ``A⁻¹ = L⁻ᵀ L⁻¹`` and ``log|A| = 2 Σ log L_ii``. The
+    gradient is taken with respect to a symmetric ``A`` (the symmetrised gradient).
+
+    Example:
+        >>> import math, torch
+        >>> inv, logdet = spd_inverse_logdet(torch.diag(torch.tensor([2.0, 4.0], dtype=torch.float64)))
+        >>> [round(v, 12) for v in inv.diagonal().tolist()], abs(logdet.item() - math.log(8.0)) < 1e-15
+        ([0.5, 0.25], True)
     """
     return _SPDInverseLogdet.apply(A)
 
@@ -242,6 +259,17 @@ class SETerms:
 
     The per-pair constants that do not depend on the input distribution are derived once, on
     first use, in :attr:`pairs`.
+
+    Example:
+        >>> import math, torch
+        >>> f64 = dict(dtype=torch.float64)
+        >>> terms = SETerms(  # a GP mean through one centre at 0 with weight 2, ℓ = 1, σ² = 1
+        ...     inputs=torch.zeros(1, 1, **f64), inv_lengthscales=torch.ones(1, 1, **f64),
+        ...     log_signal_variance=torch.zeros(1, **f64), beta=torch.full((1, 1), 2.0, **f64),
+        ...     inv_k=None)
+        >>> mean_f, cov_f, cross = se_moment_match(torch.ones(1, **f64), torch.zeros(1, 1, **f64), terms)
+        >>> abs(mean_f.item() - 2 * math.exp(-0.5)) < 1e-15, abs(cov_f.item()) < 1e-15  # a point input
+        (True, True)
     """
 
     inputs: Tensor
@@ -252,6 +280,7 @@ class SETerms:
 
     @functools.cached_property
     def pairs(self) -> _PairConstants:
+        """The input-independent constants of the output pairs ``a <= b`` (built once)."""
         return _PairConstants.build(self)
 
 
@@ -311,6 +340,10 @@ def pair_indices(num_outputs: int, device: torch.device | None = None) -> tuple[
 
     The ``D`` diagonal pairs ``(a, a)`` come first (so per-pair tensors of the diagonal pairs are
     a leading slice), then the pairs ``a < b`` in row-major order.
+
+    Example:
+        >>> [t.tolist() for t in pair_indices(3)]
+        [[0, 1, 2, 0, 0, 1], [0, 1, 2, 1, 2, 2]]
     """
     diag = torch.arange(num_outputs, device=device)
     upper = torch.triu_indices(num_outputs, num_outputs, offset=1, device=device)
@@ -325,7 +358,13 @@ def _diagonal_pair_mask(num_outputs: int, device: torch.device | None = None) ->
 
 @functools.cache
 def pair_to_matrix_index(num_outputs: int, device: torch.device | None = None) -> Tensor:
-    """``(D, D)`` index into the pair vector: entry ``[a, b]`` is the pair of ``(min, max)``."""
+    """``(D, D)`` index into the pair vector: entry ``[a, b]`` is the pair of ``(min, max)``
+    (symmetric; the inverse of :func:`pair_indices`).
+
+    Example:
+        >>> pair_to_matrix_index(3).tolist()
+        [[0, 3, 4], [3, 1, 5], [4, 5, 2]]
+    """
     ia, ib = pair_indices(num_outputs, device)
     lookup = torch.empty(num_outputs, num_outputs, dtype=torch.long, device=device)
     pairs = torch.arange(ia.numel(), device=device)
@@ -336,7 +375,20 @@ def pair_to_matrix_index(num_outputs: int, device: torch.device | None = None) -
 
 def se_moment_match(mean: Tensor, cov: Tensor, terms: SETerms) -> tuple[Tensor, Tensor, Tensor]:
     """Exact moments of ``f(x̃)``, ``x̃ ~ N(mean, cov)``: mean ``(..., D)``, covariance
-    ``(..., D, D)`` and ``Cov[x̃, f(x̃)]: (..., E, D)``; see :func:`se_moment_match_factor`."""
+    ``(..., D, D)`` and ``Cov[x̃, f(x̃)] = S C: (..., E, D)``; see
+    :func:`se_moment_match_factor` for the formulas (unchecked inputs).
+
+    Example:
+        >>> import torch
+        >>> from safe_pilco.models import MGPR
+        >>> X = torch.linspace(-1, 1, 5, dtype=torch.float64)[:, None]
+        >>> gp = MGPR(X, torch.sin(X), lengthscales=[0.8], signal_variance=1.0, noise_variance=0.01)
+        >>> m = torch.tensor([0.3], dtype=torch.float64)
+        >>> mean_f, cov_f, cross = se_moment_match(m, torch.zeros(1, 1, dtype=torch.float64), gp.posterior_terms())
+        >>> mu, var = gp.predict(m)  # a point input: the GP's prediction at m
+        >>> bool(torch.allclose(mean_f, mu)), bool(torch.allclose(cov_f[0], var)), cross.abs().max().item()
+        (True, True, 0.0)
+    """
     mean_f, cov_f, factor = se_moment_match_factor(mean, cov, terms)
     return mean_f, cov_f, torch.matmul(cov, factor)
 
@@ -371,6 +423,20 @@ def se_moment_match_factor(
            splits into a constant and a shift that is folded into ``r_i``, so the ``(n, n)`` pass
            only needs the gradient of ``U`` and of ``s`` (column sums), not of ``V``.
         3. ``Cov[f_a, f_b] = y_ab (+ σ²_a if a = b and latent) - μ_a μ_b``, mirrored to ``(D, D)``.
+
+    ``factor`` is pilco-matlab's ``V`` (``gp0`` returns ``inv(s) * Cov[x̃, f]``) where ``S`` is
+    invertible, and is defined without that inverse.
+
+    Example:
+        >>> import torch
+        >>> from safe_pilco.models import MGPR
+        >>> X = torch.linspace(-1, 1, 5, dtype=torch.float64)[:, None].expand(5, 2) * torch.tensor([1.0, -0.5], dtype=torch.float64)
+        >>> gp = MGPR(X, torch.sin(X), lengthscales=[0.8, 1.2], signal_variance=1.0, noise_variance=0.01)
+        >>> m, S = torch.tensor([0.2, 0.1], dtype=torch.float64), torch.tensor([[0.3, 0.1], [0.1, 0.2]], dtype=torch.float64)
+        >>> mean_f, cov_f, C = se_moment_match_factor(m, S, gp.posterior_terms())
+        >>> _, _, cross = se_moment_match(m, S, gp.posterior_terms())
+        >>> bool(torch.allclose(S @ C, cross)), bool(torch.allclose(cov_f, cov_f.T))
+        (True, True)
     """
     fused_out = _fused_se_moments(mean, cov, terms)  # by the setting (safe_pilco.settings)
     if fused_out is not None:
@@ -503,7 +569,16 @@ def flatten_batch(
     ``beta: (Lt, D, n)`` with ``L = prod(lead)`` and ``Lt = 1`` (one GP shared by all inputs) or
     ``L`` (one per input: a batch of controllers). The GP's input dim ``E'`` is ``E`` in moment
     matching; the fused rollout passes the state with a controller that reads features of it.
-    ``terms.inv_k`` is not touched."""
+    ``terms.inv_k`` is not touched.
+
+    Example:
+        >>> import torch
+        >>> from safe_pilco.models import MGPR
+        >>> gp = MGPR(torch.zeros(4, 2, dtype=torch.float64), torch.zeros(4, 1, dtype=torch.float64))
+        >>> lead, (mean, cov, X, *_) = flatten_batch(torch.zeros(2, 3, 2, dtype=torch.float64), torch.zeros(2, 3, 2, 2, dtype=torch.float64), gp.posterior_terms())
+        >>> lead, tuple(mean.shape), tuple(cov.shape), tuple(X.shape)  # L = 6, one shared GP
+        ((2, 3), (6, 2), (6, 2, 2), (1, 4, 2))
+    """
     X, inv_ell, log_sf2, beta = (
         terms.inputs,
         terms.inv_lengthscales,
@@ -574,6 +649,15 @@ def se_ard_kernel(
     Shapes (leading dims broadcast): ``x1: (..., n, E)``, ``x2: (..., m, E)``,
     ``inv_lengthscales: (..., D, E)`` (``1/ℓ``), ``log_signal_variance: (..., D)``;
     returns ``(..., D, n, m)``.
+
+    Example:
+        >>> import math, torch
+        >>> x = torch.tensor([[0.0], [1.0]], dtype=torch.float64)
+        >>> K = se_ard_kernel(x, x, torch.tensor([[2.0]], dtype=torch.float64), torch.tensor([math.log(3.0)], dtype=torch.float64))
+        >>> tuple(K.shape), [round(v, 12) for v in K[0].diagonal().tolist()]  # (D, n, m); k(x, x) = σ²
+        ((1, 2, 2), [3.0, 3.0])
+        >>> abs(K[0, 0, 1].item() - 3 * math.exp(-0.5 * 2.0**2)) < 1e-15  # distance 1, ℓ = ½
+        True
     """
     centre = x2.mean(-2, keepdim=True).detach()  # translation invariance: expand near the data
     a = (x1 - centre)[..., None, :, :] * inv_lengthscales[..., :, None, :]  # (..., D, n, E)

@@ -53,6 +53,18 @@ def squash_moments(
     Returns:
         mean_g: ``(..., F)``, cov_g: ``(..., F, F)``, and ``dgain: (..., F)`` the expected
         derivative ``E[g'(u)]``, so that ``Cov[x, g(u)] = Cov[x, u] * dgain`` (column scaling).
+
+    Example:
+        >>> import math, torch
+        >>> m, S, e = (torch.tensor(v, dtype=torch.float64) for v in ([0.3], [[0.2]], [2.0]))
+        >>> mean_g, cov_g, dgain = squash_moments(m, S, e, "sin")
+        >>> abs(mean_g.item() - 2 * math.exp(-0.1) * math.sin(0.3)) < 1e-15  # e e^{-s/2} sin m
+        True
+        >>> abs(dgain.item() - 2 * math.exp(-0.1) * math.cos(0.3)) < 1e-15  # e e^{-s/2} cos m
+        True
+        >>> var = 2.0**2 * 0.5 * (1 - math.exp(-2 * 0.2) * math.cos(0.6)) - mean_g.item() ** 2
+        >>> abs(cov_g.item() - var) < 1e-14  # e² (1 - e^{-2s} cos 2m) / 2 - E[g]²
+        True
     """
     var = cov.diagonal(dim1=-2, dim2=-1)
     if kind == "sin":
@@ -88,7 +100,17 @@ def squash_moments(
 
 
 def squash(u: Tensor, amplitude: Tensor, kind: SquashName = "sin") -> Tensor:
-    """Pointwise squashing ``g(u)`` of ``u: (..., F)`` (see :func:`squash_moments`)."""
+    """Pointwise squashing ``g(u)`` of ``u: (..., F)`` with amplitudes ``amplitude: (F,)``:
+    ``e sin u`` (``"sin"``) or ``e (9 sin u + sin 3u) / 8`` (``"sat"``); ``|g(u)| <= e``
+    (see :func:`squash_moments`).
+
+    Example:
+        >>> import math, torch
+        >>> e = torch.tensor([2.0], dtype=torch.float64)
+        >>> u = torch.tensor([[math.pi / 2]], dtype=torch.float64)
+        >>> squash(u, e, "sin").item(), squash(u, e, "sat").item()  # both reach e at π/2
+        (2.0, 2.0)
+    """
     if kind == "sin":
         return amplitude * torch.sin(u)
     if kind == "sat":

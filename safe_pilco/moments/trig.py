@@ -9,6 +9,10 @@ vector ``φ = [x, sin θ, cos θ]`` (``D + 2K``) has, with ``σ²_i = S_θiθi``
   ``E[sin θ_i cos θ_j] = ½ (e^{-½(…+2c_ij)} sin(m_i+m_j) + e^{-½(…-2c_ij)} sin(m_i-m_j))``;
 * ``Cov[x, sin θ_i] = S[:, θ_i] E[cos θ_i]`` and ``Cov[x, cos θ_i] = -S[:, θ_i] E[sin θ_i]``
   (Stein's lemma).
+
+The order ``[x, sin θ_1 … sin θ_K, cos θ_1 … cos θ_K]`` differs from pilco-matlab's ``gTrig``,
+which interleaves ``[sin θ_1, cos θ_1, sin θ_2, …]``:
+:meth:`~safe_pilco.policy.features.StateFeatures.pilco_matlab_order` maps between them.
 """
 
 from __future__ import annotations
@@ -20,7 +24,15 @@ from torch import Tensor
 
 
 def trig_features(x: Tensor, angle_dims: Sequence[int]) -> Tensor:
-    """``φ = [x, sin θ, cos θ]`` for ``x: (..., D)``; returns ``(..., D + 2K)``."""
+    """``φ = [x, sin θ, cos θ]`` for ``x: (..., D)``, ``θ = x[angle_dims]``; returns
+    ``(..., D + 2K)``.
+
+    Example:
+        >>> import math, torch
+        >>> phi = trig_features(torch.tensor([[1.0, math.pi / 6]], dtype=torch.float64), [1])
+        >>> [round(v, 12) for v in phi[0].tolist()]  # [x, θ, sin θ, cos θ]
+        [1.0, 0.523598775598, 0.5, 0.866025403784]
+    """
     theta = x[..., list(angle_dims)]
     return torch.cat([x, torch.sin(theta), torch.cos(theta)], dim=-1)
 
@@ -36,6 +48,18 @@ def trig_moments(
     Returns:
         mean_phi ``(..., D + 2K)``, cov_phi ``(..., D + 2K, D + 2K)``, and
         ``Cov[x, φ]: (..., D, D + 2K)``.
+
+    Example:
+        >>> import math, torch
+        >>> m = torch.tensor([0.4, 1.0], dtype=torch.float64)
+        >>> S = torch.tensor([[0.2, 0.05], [0.05, 0.3]], dtype=torch.float64)
+        >>> mean, cov, cross = trig_moments(m, S, [1])  # φ = [x₀, θ, sin θ, cos θ]
+        >>> abs(mean[2].item() - math.exp(-0.15) * math.sin(1.0)) < 1e-15  # e^{-σ²/2} sin m
+        True
+        >>> abs(cross[0, 3].item() + 0.05 * mean[2].item()) < 1e-15  # Cov[x₀, cos θ] = -S₀θ E[sin θ]
+        True
+        >>> bool(torch.allclose(cov, cov.T))
+        True
     """
     idx = list(angle_dims)
     m = mean[..., idx]  # (..., K)

@@ -55,7 +55,14 @@ STATE_LABELS: dict[str, tuple[tuple[str, str], ...]] = {
 
 
 def state_label(config: dict[str, Any], d: int, prefix: str = "") -> str:
-    """Axis label of state coordinate ``d`` with its unit (``x[d] (raw units)`` if unknown)."""
+    """Axis label of state coordinate ``d`` with its unit (``x[d] (raw units)`` if unknown).
+
+    Example:
+        >>> state_label({"env": "SafePilco/CartPoleSwingUp-v0"}, 0)
+        'cart position $x$ [m]'
+        >>> state_label({}, 2, prefix="final ")
+        'final state $x_{2}$ [raw units]'
+    """
     known = STATE_LABELS.get(str(config.get("env", "")), ())
     if d < len(known):
         name, unit = known[d]
@@ -64,6 +71,22 @@ def state_label(config: dict[str, Any], d: int, prefix: str = "") -> str:
 
 
 def state_name(config: dict[str, Any], d: int) -> str:
-    """The name of state coordinate ``d`` without its unit (``x_d`` if unknown)."""
+    """The name of state coordinate ``d`` without its unit (``x_d`` if unknown).
+
+    Example:
+        >>> state_name({"env": "SafePilco/CartPoleSwingUp-v0"}, 0), state_name({}, 3)
+        ('cart position $x$', '$x_{3}$')
+    """
     known = STATE_LABELS.get(str(config.get("env", "")), ())
     return known[d][0] if d < len(known) else f"$x_{{{d}}}$"
+
+
+def state_unit(config: dict[str, Any], d: int) -> str:
+    """The unit of state coordinate ``d`` (``raw units`` if unknown).
+
+    Example:
+        >>> state_unit({"env": "SafePilco/CartPoleSwingUp-v0"}, 0), state_unit({}, 0)
+        ('m', 'raw units')
+    """
+    known = STATE_LABELS.get(str(config.get("env", "")), ())
+    return known[d][1] if d < len(known) else "raw units"

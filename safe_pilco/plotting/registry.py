@@ -1,12 +1,14 @@
 """The figures ``safe-pilco figures`` makes (:data:`FIGURES`) and :func:`make_figures`, which
-makes every figure a set of runs supports.
+draws each of them for every family of runs.
 
-Runs are grouped by their configuration's name (:func:`~safe_pilco.plotting.runs.group_runs`);
-each group gets the figures over its seeds and those of its first seed, and each pair of groups on
-the same environment and constraints with safety on and off gets Safe-PILCO against PILCO. A
-figure whose inputs are absent is skipped with the reason (its
-:class:`~safe_pilco.errors.FigureDataError`). The command's arguments and output are in
-:mod:`safe_pilco.cli`.
+Runs are grouped by what differs between them (:func:`~safe_pilco.plotting.runs.group_runs`: a
+sweep's grid cells, or the configuration keys in which runs differ); the groups on one
+environment form a family, and each figure is drawn once per family with one curve, colour or
+panel per group (never pooling groups). ``safety_performance`` needs a family with a group with
+``safety.enabled = true`` and one with ``false`` (the sweep ``--grid safety.enabled=true,false``).
+A figure that cannot be drawn is reported with the reason (its
+:class:`~safe_pilco.errors.FigureDataError`) in :attr:`MakeReport.skipped`; the command's
+arguments, output and exit status are in :mod:`safe_pilco.cli`.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from .figures.prediction import long_term_prediction
 from .figures.rejections import rejections
 from .figures.safety_performance import safety_performance
 from .figures.trajectories import trajectories
-from .runs import Run, group_runs
+from .runs import Run, RunGroup, group_runs
 from .style import FigureResult, save_figure
 
 #: The figure names accepted by ``--only``, in the order they are made.
@@ -39,30 +41,24 @@ FIGURES = (
 )
 
 
-def _pairs(groups: dict[str, list[Run]]) -> list[tuple[str, str]]:
-    """(safe, unsafe) group names: same environment and constraints, safety on and off."""
-    out = []
-    for a, ra in groups.items():
-        for b, rb in groups.items():
-            ca, cb = ra[0].config, rb[0].config
-            if (
-                ca["safety"]["enabled"]
-                and not cb["safety"]["enabled"]
-                and ca["env"] == cb["env"]
-                and ca["safety"]["constraints"] == cb["safety"]["constraints"]
-            ):
-                out.append((a, b))
-    return out
-
-
 @dataclass
 class MakeReport:
-    """What :func:`make_figures` wrote (``paths``; ``made``: ``(figure, group)``) and skipped
-    (``(figure, group, reason)``)."""
+    """What :func:`make_figures` wrote (``paths``; ``made``: ``(figure, family)``), could not
+    draw (``skipped``: ``(figure, family, reason)``) and the groups it drew (``groups``:
+    family -> labels)."""
 
     paths: list[Path] = field(default_factory=list)
     made: list[tuple[str, str]] = field(default_factory=list)
     skipped: list[tuple[str, str, str]] = field(default_factory=list)
+    groups: dict[str, list[str]] = field(default_factory=dict)
+
+
+def families(groups: Sequence[RunGroup]) -> dict[str, list[RunGroup]]:
+    """The groups by family (the file-name stem of their figures), in order."""
+    out: dict[str, list[RunGroup]] = {}
+    for group in groups:
+        out.setdefault(group.family, []).append(group)
+    return out
 
 
 def make_figures(
@@ -75,13 +71,16 @@ def make_figures(
     episode: int | None = None,
     say: Callable[[str], None] = print,
 ) -> MakeReport:
-    """Every figure the runs support, written to ``out_dir`` as ``GROUP_FIGURE.FORMAT``.
+    """Every figure (or those in ``only``) for every family of the runs, written to ``out_dir``
+    as ``FAMILY_FIGURE.FORMAT``.
 
-    Runs are grouped by configuration name; per group: learning curves, calibration and
-    rejections over all its seeds, the long-term prediction (``episode``, default the last
-    learned one), trajectories and the model check of its first seed. Safe-PILCO against PILCO is
-    made for each pair of groups on the same environment and constraints with safety on and off.
-    A figure whose inputs are absent is skipped, with the reason given to ``say``.
+    Runs are grouped by :func:`~safe_pilco.plotting.runs.group_runs`; per family: learning
+    curves, calibration and rejections over all seeds of each group, the long-term prediction
+    (``episode``: a learned-episode number, default each run's last learned one), trajectories
+    and the model check of each group's first seed, and Safe-PILCO against PILCO. What cannot
+    be drawn is in the report's ``skipped``, with the reason given to ``say``
+    (``cannot draw FIGURE of FAMILY: REASON``); run directories without ``config.toml`` or
+    ``metrics.csv`` are left out, said as ``skipping run DIR: ...``.
     """
     wanted = list(FIGURES) if not only else list(only)
     unknown = [w for w in wanted if w not in FIGURES]
@@ -97,50 +96,40 @@ def make_figures(
             say(f"skipping run {d}: {exc}")
             continue
         usable.append(d)
-    groups = group_runs(usable)
-    plans: list[tuple[str, str, Callable[[], FigureResult]]] = []
-    for name, runs in groups.items():
-        first = runs[0]
-        plans += [
-            ("learning_curves", name, functools.partial(learning_curves, runs)),
-            ("prediction", name, functools.partial(long_term_prediction, first, episode)),
-            ("trajectories", name, functools.partial(trajectories, first, episode=episode)),
-            ("calibration", name, functools.partial(risk_calibration, runs)),
-            ("rejections", name, functools.partial(rejections, runs)),
-            ("model_check", name, functools.partial(model_check, first)),
-        ]
-    for safe, unsafe in _pairs(groups):
-        plans.append(
-            (
-                "safety_performance",
-                f"{safe}_vs_{unsafe}",
-                functools.partial(safety_performance, groups[safe], groups[unsafe]),
-            )
+    makers: dict[str, Callable[[list[RunGroup]], FigureResult]] = {
+        "learning_curves": learning_curves,
+        "prediction": functools.partial(long_term_prediction, episode=episode),
+        "trajectories": functools.partial(trajectories, episode=episode),
+        "calibration": risk_calibration,
+        "rejections": rejections,
+        "model_check": model_check,
+        "safety_performance": safety_performance,
+    }
+    for family, groups in families(group_runs(usable)).items():
+        report.groups[family] = [g.label for g in groups]
+        say(
+            f"{family}: {len(groups)} group(s): "
+            + "; ".join(f"{g.label} ({g.seeds_text})" for g in groups)
         )
-    plans.sort(key=lambda p: FIGURES.index(p[0]))
-    for figure_name, group, make in plans:
-        if figure_name not in wanted:
-            continue
-        try:
-            result = make()
-        except FigureDataError as exc:
-            report.skipped.append((figure_name, group, str(exc)))
-            say(f"skipped {figure_name} of {group}: {exc}")
-            continue
-        paths = save_figure(
-            result.figure, out_dir, f"{group}_{figure_name}", formats=formats, dpi=dpi
-        )
-        report.paths.extend(paths)
-        report.made.append((figure_name, group))
-        for p in paths:
-            say(f"wrote {p}")
-    for w in wanted:
-        if not any(p[0] == w for p in plans):
-            reason = (
-                "needs a safe and an unsafe group on the same environment and constraints"
-                if w == "safety_performance"
-                else "no runs"
+        for figure_name in FIGURES:
+            if figure_name not in wanted:
+                continue
+            try:
+                result = makers[figure_name](groups)
+            except FigureDataError as exc:
+                reason = str(exc).splitlines()[0]
+                report.skipped.append((figure_name, family, reason))
+                say(f"cannot draw {figure_name} of {family}: {reason}")
+                continue
+            paths = save_figure(
+                result.figure, out_dir, f"{family}_{figure_name}", formats=formats, dpi=dpi
             )
-            report.skipped.append((w, "", reason))
-            say(f"skipped {w}: {reason}")
+            report.paths.extend(paths)
+            report.made.append((figure_name, family))
+            for p in paths:
+                say(f"wrote {p}")
+    if not usable:
+        for w in wanted:
+            report.skipped.append((w, "", "no usable run directory"))
+            say(f"cannot draw {w}: no usable run directory (with config.toml and metrics.csv)")
     return report

@@ -16,8 +16,8 @@ function of :mod:`safe_pilco.plotting` with its inputs)::
 group of runs --, ``--episode`` where the figure has one, and the output options of
 :func:`safe_pilco.cli.add_figure_output_arguments`), finds the runs
 (:func:`~safe_pilco.plotting.runs.find_runs`), draws, writes ``--out/STEM.FORMAT``
-(:func:`~safe_pilco.plotting.style.save_figure`; the default stem is the first run's configuration
-name and the figure's, ``SAFE_vs_UNSAFE_NAME`` with groups) and returns the exit status: 1, with
+(:func:`~safe_pilco.plotting.style.save_figure`; the default stem is the runs' family -- their
+configuration names, :func:`~safe_pilco.plotting.runs.group_runs` -- and the figure's name) and returns the exit status: 1, with
 the message on stderr, when a directory holds no run or the runs lack the figure's data
 (:class:`~safe_pilco.errors.FigureDataError`).
 """
@@ -32,7 +32,7 @@ from typing import Any, Protocol
 
 from ..cli import add_figure_output_arguments, figure_script_parser
 from ..errors import FigureDataError
-from .runs import Run, find_runs
+from .runs import find_runs, group_runs
 from .style import FigureResult, save_figure
 
 #: ``draw(runs, args)``: the figure of the runs found (a list of run directories; with groups, a
@@ -76,7 +76,7 @@ def figure_script(
         try:
             found = {g: _find(dirs) for g, dirs in given.items()}
             result = draw(found if groups else found[""], args)
-            stem = args.stem or "_vs_".join(Run(r[0]).name for r in found.values()) + f"_{name}"
+            stem = args.stem or "_vs_".join(_family(r) for r in found.values()) + f"_{name}"
         except FigureDataError as exc:
             print(f"{name}.py: {exc}", file=sys.stderr)
             return 1
@@ -86,6 +86,11 @@ def figure_script(
 
     main.__doc__ = f"Make the {name} figure from the command line ``argv``; the exit status."
     return main
+
+
+def _family(runs: Sequence[Path]) -> str:
+    """The file-name stem of the runs' figures: the family of their first group."""
+    return group_runs(runs)[0].family
 
 
 def _find(dirs: Sequence[str]) -> list[Path]:

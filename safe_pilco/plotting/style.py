@@ -25,7 +25,7 @@ if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
-    from .runs import Run
+    from .runs import RunGroup
 
 #: Okabe & Ito's colour-blind safe palette.
 PALETTE: dict[str, str] = {
@@ -126,18 +126,34 @@ def save_figure(
     return paths
 
 
-def shade_random(ax: Axes, runs: Sequence[Run]) -> None:
-    """Grey band over the random rollouts (those of the first run: all seeds share the config)."""
-    randoms = [e for e, k in runs[0].kinds().items() if k == "random"]
-    if randoms:
+def shade_random(ax: Axes, groups: Sequence[RunGroup]) -> None:
+    """Grey band over the random rollouts, at learned episodes ``1 − R, ..., 0`` (``R``: the
+    most random rollouts of the groups' configurations); labelled with their number."""
+    rollouts = max((g.experiment.random_rollouts for g in groups), default=0)
+    if rollouts:
         ax.axvspan(
-            min(randoms) - 0.5,
-            max(randoms) + 0.5,
+            0.5 - rollouts,
+            0.5,
             color=PALETTE["grey"],
             alpha=0.15,
             lw=0,
-            label="random rollouts",
+            label=f"random rollouts ({rollouts}, drawn at ≤ 0)",
         )
+
+
+def episode_axis(ax: Axes, label: str = "learned episode") -> None:
+    """The x axis of learned episodes: integer ticks, numbers only from 1 (the random rollouts,
+    at ``≤ 0``, are the shaded band of :func:`shade_random`)."""
+    from matplotlib.ticker import FuncFormatter, MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _pos: f"{x:.0f}" if x >= 0.5 else ""))
+    ax.set_xlabel(label)
+
+
+def group_color(index: int) -> str:
+    """The colour of the ``index``-th group of a figure (the :data:`CYCLE`, repeating)."""
+    return CYCLE[index % len(CYCLE)]
 
 
 def median_band(

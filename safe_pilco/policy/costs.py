@@ -38,7 +38,16 @@ def expected_exp_quadratic(mean: Tensor, cov: Tensor, target: Tensor, W: Tensor)
 
     Closed form: ``|I + S W|^{-½} exp(-½ (m - t)ᵀ W (I + S W)⁻¹ (m - t))``; with ``W = G Gᵀ``
     (eigen-factor, valid for positive semi-definite W) this is computed from the SPD matrix
-    ``I + Gᵀ S G``. Shapes: ``mean (..., D)``, ``cov (..., D, D)``, ``W (D, D)``; returns ``(...)``.
+    ``I + Gᵀ S G``. Shapes: ``mean (..., D)``, ``cov (..., D, D)``, ``target (D,)``,
+    ``W (D, D)``; returns ``(...)``. Inputs are not validated (the costs' entry points do).
+
+    Example:
+        >>> import math, torch
+        >>> one = lambda v: torch.tensor([v], dtype=torch.float64)
+        >>> e = expected_exp_quadratic(one(1.0), one(0.5)[None], one(0.0), one(2.0)[None])
+        >>> # 1-D: (1 + s w)^{-½} exp(-½ w m² / (1 + s w)) with m = 1, s = 0.5, w = 2
+        >>> abs(e.item() - math.exp(-0.5) / math.sqrt(2.0)) < 1e-15
+        True
     """
     eigval, eigvec = torch.linalg.eigh(W)
     G = eigvec * eigval.clamp_min(0.0).sqrt()  # W = G Gᵀ
@@ -51,7 +60,24 @@ def expected_exp_quadratic(mean: Tensor, cov: Tensor, target: Tensor, W: Tensor)
 
 
 class Cost(abc.ABC):
-    """A state cost ``c(x)`` with exact Gaussian expectation."""
+    """A state cost ``c(x)`` with exact Gaussian expectation.
+
+    A subclass sets ``state_dim`` (``D``) and implements :meth:`value` (``x: (..., D) ->
+    (...)``) and :meth:`moments` (``E[c]`` and ``Var[c]`` for ``x ~ N(mean, cov)``). Calling a
+    cost checks ``x`` and evaluates it; :meth:`expected` checks the Gaussian. Costs add and
+    scale: ``a + b`` and ``w * a`` are :class:`CostSum`.
+
+    Example:
+        >>> import torch
+        >>> cost = QuadraticCost(torch.zeros(2, dtype=torch.float64), torch.ones(2, dtype=torch.float64))
+        >>> cost(torch.tensor([[1.0, 2.0]], dtype=torch.float64)).tolist()  # 1² + 2²
+        [5.0]
+        >>> m, S = torch.zeros(2, dtype=torch.float64), torch.eye(2, dtype=torch.float64)
+        >>> cost.expected(m, S).item()  # tr(W S)
+        2.0
+        >>> (3 * cost).expected(m, S).item()
+        6.0
+    """
 
     state_dim: int
 
@@ -75,7 +101,9 @@ class Cost(abc.ABC):
     ) -> Tensor | tuple[Tensor, Tensor]:
         """``E[c(x)]`` (and ``Var[c(x)]`` with ``return_variance``) for ``x ~ N(mean, cov)``.
 
-        Shapes: ``mean (..., D)``, ``cov (..., D, D)``; returns ``(...)``.
+        Shapes: ``mean (..., D)``, ``cov (..., D, D)``; returns ``(...)``. ``ValueError`` naming
+        ``mean`` or ``cov`` for a shape mismatch, NaN, or a covariance that is not symmetric
+        positive semi-definite.
         """
         mean = as_tensor(mean, "mean")
         cov = as_tensor(cov, "cov", dtype=mean.dtype)
@@ -102,6 +130,18 @@ class SaturatingCost(Cost):
         target: ``(D,)`` target state ``t``.
         weights: ``(D, D)`` positive semi-definite ``W`` (or ``(D,)`` for a diagonal), e.g.
             ``W = I / σ_c²`` for a cost width ``σ_c``.
+
+    Example:
+        >>> import math, torch
+        >>> cost = SaturatingCost(torch.zeros(1, dtype=torch.float64), torch.ones(1, dtype=torch.float64))
+        >>> m, S = torch.ones(1, dtype=torch.float64), torch.eye(1, dtype=torch.float64)
+        >>> exp_c, var_c = cost.expected(m, S, return_variance=True)
+        >>> # 1-D, w = s = m = 1: E[c] = 1 - (1 + s w)^{-½} exp(-½ w m² / (1 + s w))
+        >>> abs(exp_c.item() - (1 - math.exp(-0.25) / math.sqrt(2))) < 1e-15
+        True
+        >>> e2 = math.exp(-1 / 3) / math.sqrt(3)  # the same with 2w
+        >>> abs(var_c.item() - (e2 - (1 - exp_c.item()) ** 2)) < 1e-15
+        True
     """
 
     def __init__(self, target: Tensor, weights: Tensor) -> None:
@@ -132,6 +172,18 @@ class QuadraticCost(Cost):
 
     ``E[c] = tr(W S) + (m - t)ᵀ W (m - t)`` and
     ``Var[c] = 2 tr(W S W S) + 4 (m - t)ᵀ W S W (m - t)``.
+
+    Args:
+        target: ``(D,)`` target state ``t``.
+        weights: ``(D, D)`` positive semi-definite ``W`` (or ``(D,)`` for a diagonal).
+
+    Example:
+        >>> import torch
+        >>> cost = QuadraticCost(torch.zeros(1, dtype=torch.float64), torch.tensor([2.0], dtype=torch.float64))
+        >>> m, S = torch.ones(1, dtype=torch.float64), torch.tensor([[0.5]], dtype=torch.float64)
+        >>> exp_c, var_c = cost.expected(m, S, return_variance=True)
+        >>> exp_c.item(), var_c.item()  # w s + w m² = 3; 2 w² s² + 4 m² w² s = 10
+        (3.0, 10.0)
     """
 
     def __init__(self, target: Tensor, weights: Tensor) -> None:
@@ -171,6 +223,22 @@ class CostSum(Cost):
     cross-moments of the parts; it is exact for sums of :class:`SaturatingCost` (the product of
     two Gaussian-shaped terms is Gaussian-shaped) and of a single part of any kind. Other
     combinations raise :class:`NotImplementedError` when the variance is asked for.
+
+    Args:
+        costs: the parts ``c_k`` (nested sums are flattened), all on the same ``D``.
+        weights: ``w_k`` (default 1 each).
+
+    Example:
+        >>> import torch
+        >>> one = torch.ones(1, dtype=torch.float64)
+        >>> a, b = SaturatingCost(0 * one, one), SaturatingCost(one, 4 * one)
+        >>> m, S = 0.5 * one, 0.2 * torch.eye(1, dtype=torch.float64)
+        >>> total = CostSum([a, b], [1.0, 2.0])
+        >>> bool(torch.isclose(total.expected(m, S), a.expected(m, S) + 2 * b.expected(m, S)))
+        True
+        >>> x = torch.linspace(-1, 2, 5, dtype=torch.float64)[:, None]
+        >>> bool(torch.allclose(total(x), a(x) + 2 * b(x)))
+        True
     """
 
     def __init__(self, costs: list[Cost], weights: list[float] | None = None) -> None:
@@ -237,6 +305,22 @@ class FeatureCost(Cost):
     ``E[c(φ(x))]`` uses the exact moments of ``φ`` (:meth:`StateFeatures.moments`); the result is
     exact when ``cost`` is quadratic-form based and ``φ`` Gaussian-matched, i.e. the same
     moment-matching approximation PILCO uses for its trigonometric cost features.
+
+    Args:
+        cost: a cost on the ``D + 2K`` features.
+        features: the :class:`~safe_pilco.policy.features.StateFeatures` of the ``D``-dim state.
+
+    Example:
+        >>> import math, torch
+        >>> from safe_pilco.policy.features import StateFeatures
+        >>> f = StateFeatures(1, angle_dims=(0,))  # φ = [θ, sin θ, cos θ]
+        >>> target = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+        >>> cost = FeatureCost(QuadraticCost(target, [0.0, 0.0, 1.0]), f)  # (cos θ - 1)²
+        >>> s = 0.5  # θ ~ N(0, s): E[cos θ] = e^{-s/2}, E[cos² θ] = (1 + e^{-2s}) / 2
+        >>> exact = (1 + math.exp(-2 * s)) / 2 - 2 * math.exp(-s / 2) + 1
+        >>> m, S = torch.zeros(1, dtype=torch.float64), s * torch.eye(1, dtype=torch.float64)
+        >>> abs(cost.expected(m, S).item() - exact) < 1e-15
+        True
     """
 
     def __init__(self, cost: Cost, features: StateFeatures) -> None:
@@ -258,7 +342,22 @@ class FeatureCost(Cost):
 
 
 class NormalizedCost(Cost):
-    """A raw-unit cost evaluated on normalised states ``z`` (exact: the map is affine)."""
+    """A raw-unit cost evaluated on normalised states ``z`` (exact: the map is affine).
+
+    ``c_z(z) = c(scale ∘ z + offset)``; for ``z ~ N(m, S)`` the raw state is
+    ``N(scale ∘ m + offset, diag(scale) S diag(scale))``
+    (:meth:`~safe_pilco.transforms.StateNormalizer.to_raw_gaussian`).
+
+    Example:
+        >>> import torch
+        >>> from safe_pilco.transforms import StateNormalizer
+        >>> raw = QuadraticCost(torch.zeros(1, dtype=torch.float64), torch.ones(1, dtype=torch.float64))  # x²
+        >>> norm = StateNormalizer([1.0], [2.0])  # x = 2 z + 1 (lists become float64)
+        >>> cost = NormalizedCost(raw, norm)
+        >>> m, S = torch.zeros(1, dtype=torch.float64), torch.eye(1, dtype=torch.float64)
+        >>> cost.expected(m, S).item()  # E[(2 z + 1)²], z ~ N(0, 1)
+        5.0
+    """
 
     def __init__(self, cost: Cost, normalizer: StateNormalizer) -> None:
         if cost.state_dim != normalizer.state_dim:

@@ -14,6 +14,12 @@ Modules, from the numerics up:
   policies whose predicted risk is too high.
 * :mod:`~safe_pilco.safety.calibration` -- predicted risks against trajectories sampled from the
   model.
+* :mod:`~safe_pilco.safety.sampling` -- :class:`SampledVerifier`: whole trajectories drawn from
+  the GP posterior (pathwise conditioning) and the Clopper–Pearson bound on their violation
+  rate, Safe-PILCO's optional second test before a policy runs.
+* :mod:`~safe_pilco.safety.monitor` -- :class:`TubeMonitor`, :class:`MonitoredPolicy`: the
+  realised state against the predicted Gaussian at every step of an episode, and the hand-over
+  when it leaves that tube.
 * :mod:`~safe_pilco.safety.halfspaces` -- constraints as half-spaces near a point, and
   :mod:`~safe_pilco.safety.qp` -- the QP solved in place by OSQP: the pieces of the two run-time
   layers,
@@ -26,10 +32,12 @@ from .calibration import CalibrationResult, sample_trajectories, violation_calib
 from .constraints import BoxConstraint, Constraint, EllipsoidObstacle, HalfspaceConstraint
 from .filter import STATUSES, FilteredPolicy, FilterResult, SafetyFilter, filter_from_config
 from .halfspaces import linearize_constraint, num_halfspaces
+from .monitor import LinearBackup, MonitoredPolicy, TubeMonitor
 from .mpc import GPMPC, MPCResult, mpc_from_config
 from .probability import bivariate_normal_cdf, mvn_rectangle_probability, quadratic_form_cdf
 from .risk import Aggregation, RiskEstimator, TrajectoryRisk, aggregate
 from .safe_pilco import SafeDecision, SafePILCO
+from .sampling import SampledRisk, SampledVerifier
 
 __all__ = [
     "GPMPC",
@@ -42,12 +50,17 @@ __all__ = [
     "FilterResult",
     "FilteredPolicy",
     "HalfspaceConstraint",
+    "LinearBackup",
     "MPCResult",
+    "MonitoredPolicy",
     "RiskEstimator",
     "SafeDecision",
     "SafePILCO",
     "SafetyFilter",
+    "SampledRisk",
+    "SampledVerifier",
     "TrajectoryRisk",
+    "TubeMonitor",
     "aggregate",
     "bivariate_normal_cdf",
     "filter_from_config",

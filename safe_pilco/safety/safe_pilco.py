@@ -10,6 +10,12 @@ predicted risk is compared with the threshold ``ε``:
 * otherwise rejected: ``λ ← increase · λ`` (1.5) and the policy is re-optimised on the *same*
   model, up to ``max_attempts`` times.
 
+With a ``verifier`` (sampled verification, :class:`~safe_pilco.safety.sampling.SampledVerifier`:
+``S`` whole trajectories drawn from the GP posterior), a candidate that passed ``risk < ε`` is
+accepted only when the Clopper–Pearson upper bound ``p̄`` of its sampled violation rate is below
+``ε`` as well; otherwise it is rejected exactly as above. The penalty is then relaxed only when
+``max(risk, p̄) < relax_below · ε``. The fallbacks below pass the same two tests.
+
 When no candidate is accepted, the last accepted parameters (then ``backup``, if given) are tried
 in turn: the first whose predicted risk *under the current model* is below ``ε`` is put back in
 the controller. If neither qualifies, the controller gets back the parameters it had before the
@@ -32,6 +38,7 @@ from torch import Tensor
 from ..errors import NumericalError
 from ..pilco import PILCO
 from .risk import RiskEstimator
+from .sampling import SampledRisk, SampledVerifier
 
 logger = logging.getLogger(__name__)
 
@@ -51,11 +58,20 @@ class SafeDecision:
         expected_cost: its predicted expected cost.
         penalty: ``λ`` used in the last attempt; ``next_penalty``: ``λ`` for the next call.
         attempts: optimisations run; ``candidate_risks``: predicted risk of each candidate.
+        candidate_verdicts: per candidate, ``"accepted"``, ``"risk"`` (moment-matched risk
+            ``>= ε``), ``"samples"`` (sampled upper bound ``>= ε``) or ``"failed"`` (the
+            optimisation or its evaluation failed numerically).
+        sampled_risk, sampled_risk_bound: the sampled violation rate of the policy now in the
+            controller and its Clopper–Pearson upper bound (``None`` without verification or
+            when nothing is executable); ``verify_samples``, ``verify_confidence``: ``S`` and the
+            bound's confidence (``None`` without verification).
+        candidate_sampled_risks, candidate_sampled_bounds: the same per candidate (``None`` for
+            a candidate that was not sampled: its moment-matched risk failed already).
 
     Example:
         >>> d = SafeDecision(True, True, "accepted", 0.01, [0.01], 3.2, 1.0, 0.75, 1, [0.01])
-        >>> d.executable, d.to_dict()["next_penalty"]
-        (True, 0.75)
+        >>> d.executable, d.to_dict()["next_penalty"], d.to_dict()["sampled_risk"]
+        (True, 0.75, None)
     """
 
     accepted: bool
@@ -68,8 +84,16 @@ class SafeDecision:
     next_penalty: float
     attempts: int
     candidate_risks: list[float] = field(default_factory=list)
+    candidate_verdicts: list[str] = field(default_factory=list)
+    sampled_risk: float | None = None
+    sampled_risk_bound: float | None = None
+    verify_samples: int | None = None
+    verify_confidence: float | None = None
+    candidate_sampled_risks: list[float | None] = field(default_factory=list)
+    candidate_sampled_bounds: list[float | None] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
+        """The decision as a plain dict (every field, lists copied): the JSON of the run's log."""
         return asdict(self)
 
 
@@ -86,6 +110,9 @@ class SafePILCO:
         max_attempts: optimisations per call before giving up.
         backup: parameters (a ``state_dict``) of a controller that may be run when no candidate
             has ever been accepted.
+        verifier: sampled verification (called as ``verifier(pilco, draw)``, returning a
+            :class:`~safe_pilco.safety.sampling.SampledRisk`); ``None``: the moment-matched risk
+            alone decides.
 
     Example:
         >>> from safe_pilco import MGPR, PILCO, LinearController, SaturatingCost
@@ -119,6 +146,7 @@ class SafePILCO:
         relax_below: float = 0.25,
         max_attempts: int = 5,
         backup: dict[str, Tensor] | None = None,
+        verifier: SampledVerifier | None = None,
     ) -> None:
         if not (0.0 < threshold < 1.0):
             raise ValueError(f"threshold: expected 0 < ε < 1, got {threshold}")
@@ -138,6 +166,7 @@ class SafePILCO:
         self.max_attempts = int(max_attempts)
         self.backup = None if backup is None else copy.deepcopy(backup)
         self.last_accepted: dict[str, Tensor] | None = None
+        self.verifier = verifier
 
     def objective(self, penalty: float | None = None, *, reduce: bool = True) -> Tensor:
         """``J + λ · risk`` from one propagation, averaged over the initial distributions
@@ -159,13 +188,57 @@ class SafePILCO:
         per_k = risk.per_constraint.reshape(-1, risk.per_constraint.shape[-1]).amax(0).tolist()
         return total, per_k, float(cost.mean())
 
+    def _check(self, risk: float, draw: int) -> tuple[str, SampledRisk | None]:
+        """The verdict on the policy in the controller: ``"accepted"``, ``"failed"``,
+        ``"risk"`` or ``"samples"`` (see :class:`SafeDecision`), with its sampled risk when
+        it was sampled (only after ``risk < ε``)."""
+        if not math.isfinite(risk):
+            return "failed", None
+        if risk >= self.threshold:
+            return "risk", None
+        if self.verifier is None:
+            return "accepted", None
+        sampled = self.verifier(self.pilco, draw)
+        return ("accepted" if sampled.upper_bound < self.threshold else "samples"), sampled
+
+    def _decision(
+        self,
+        accepted: bool,
+        source: str,
+        evaluation: tuple[float, list[float], float],
+        sampled: SampledRisk | None,
+        penalty: float,
+        attempts: int,
+        log: tuple[list[float], list[str], list[SampledRisk | None]],
+    ) -> SafeDecision:
+        risks, verdicts, samples = log
+        verifier = self.verifier
+        return SafeDecision(
+            accepted,
+            source != "none",
+            source,
+            *evaluation,
+            penalty,
+            self.penalty,
+            attempts,
+            risks,
+            verdicts,
+            None if sampled is None else sampled.estimate,
+            None if sampled is None else sampled.upper_bound,
+            None if verifier is None else verifier.samples,
+            None if verifier is None else verifier.confidence,
+            [None if r is None else r.estimate for r in samples],
+            [None if r is None else r.upper_bound for r in samples],
+        )
+
     def optimize_policy(
         self, maxiter: int = 50, restarts: int = 1, *, seed: int | None = None
     ) -> SafeDecision:
-        """Optimise, check the predicted risk, accept or re-optimise with a larger ``λ``."""
+        """Optimise, check the predicted risk (and, with a verifier, the sampled upper bound),
+        accept or re-optimise with a larger ``λ``."""
         controller = self.pilco.controller
         before = copy.deepcopy(controller.state_dict())
-        candidate_risks: list[float] = []
+        log: tuple[list[float], list[str], list[SampledRisk | None]] = ([], [], [])
         lam = self.penalty
         for attempt in range(1, self.max_attempts + 1):
             try:
@@ -179,54 +252,43 @@ class SafePILCO:
             except NumericalError as exc:
                 logger.warning("Safe-PILCO attempt %d failed: %s", attempt, exc)
                 risk, per_k, cost = math.nan, [], math.nan
-            candidate_risks.append(risk)
-            if math.isfinite(risk) and risk < self.threshold:
+            verdict, sampled = self._check(risk, attempt)
+            for entry, item in zip(log, (risk, verdict, sampled), strict=True):
+                entry.append(item)  # type: ignore[attr-defined]
+            if verdict == "accepted":
                 self.last_accepted = copy.deepcopy(controller.state_dict())
+                worst = risk if sampled is None else max(risk, sampled.upper_bound)
                 self.penalty = (
-                    lam * self.decrease if risk < self.relax_below * self.threshold else lam
+                    lam * self.decrease if worst < self.relax_below * self.threshold else lam
                 )
-                decision = SafeDecision(
-                    True,
-                    True,
-                    "accepted",
-                    risk,
-                    per_k,
-                    cost,
-                    lam,
-                    self.penalty,
-                    attempt,
-                    candidate_risks,
+                decision = self._decision(
+                    True, "accepted", (risk, per_k, cost), sampled, lam, attempt, log
                 )
                 logger.info("Safe-PILCO accepted: %s", decision)
                 return decision
             lam *= self.increase
         self.penalty = lam
-        source, risk, per_k, cost = "none", math.nan, [], math.nan
-        for name, params in (("previous", self.last_accepted), ("backup", self.backup)):
+        source, evaluation, kept = "none", (math.nan, [], math.nan), None
+        for draw, (name, params) in enumerate(
+            (("previous", self.last_accepted), ("backup", self.backup)),
+            start=self.max_attempts + 1,
+        ):
             if params is None:
                 continue
             controller.load_state_dict(params)
             try:
-                risk, per_k, cost = self.evaluate()
+                evaluation = self.evaluate()
             except NumericalError:
-                risk, per_k, cost = math.nan, [], math.nan
-            if math.isfinite(risk) and risk < self.threshold:
+                evaluation = (math.nan, [], math.nan)
+            verdict, kept = self._check(evaluation[0], draw)
+            if verdict == "accepted":
                 source = name
                 break
         if source == "none":
             controller.load_state_dict(before)
-            risk, per_k, cost = math.nan, [], math.nan
-        decision = SafeDecision(
-            False,
-            source != "none",
-            source,
-            risk,
-            per_k,
-            cost,
-            lam / self.increase,
-            lam,
-            self.max_attempts,
-            candidate_risks,
+            evaluation, kept = (math.nan, [], math.nan), None
+        decision = self._decision(
+            False, source, evaluation, kept, lam / self.increase, self.max_attempts, log
         )
         logger.info("Safe-PILCO rejected every candidate: %s", decision)
         return decision

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from .. import progress
 from .spec import Member, SweepError
 from .status import episodes_done, total_episodes
 
@@ -38,6 +39,9 @@ BACKENDS = ("local", "ray")
 #: Where progress lines go (``print`` by default).
 Say = Callable[[str], None]
 
+#: Seconds between a member's progress lines in its log (GP fit, policy search, kernel build).
+MEMBER_INTERVAL = 10.0
+
 
 def tail(text: str, lines: int = 6, chars: int = 1500) -> str:
     """The last ``lines`` lines of ``text``, at most ``chars`` characters (an error's gist)."""
@@ -48,7 +52,9 @@ def execute_member(run_dir: str, config: ExperimentConfig, log_path: str) -> dic
     """Run (or continue) one member; never raises. Used by every backend, in the worker.
 
     Holds an exclusive ``flock`` on the member's log file while running (a second process for
-    the same member waits for the first). Returns ``{"status": "done" | "failed", "error": ...,
+    the same member waits for the first). The run's episode lines go to the log, and its
+    progress (:class:`safe_pilco.progress.LineReporter`, a line every :data:`MEMBER_INTERVAL`
+    seconds, indented) too. Returns ``{"status": "done" | "failed", "error": ...,
     "wall_seconds": ...}``.
     """
     import fcntl  # POSIX only, like the rest of the run-directory code
@@ -77,7 +83,10 @@ def execute_member(run_dir: str, config: ExperimentConfig, log_path: str) -> dic
                             f"{path}: its config.toml differs from this sweep member's "
                             f"configuration in {diff[0]} (saved {diff[1]!r}, member {diff[2]!r})"
                         )
-                run_experiment(config, path, progress=lambda m: log.write(m + "\n"))
+                # Episode lines at the start of a line, the progress of the GP fits and policy
+                # searches indented under them every ~10 s (the driver shows both).
+                with progress.reporting(progress.LineReporter(log, interval=MEMBER_INTERVAL)):
+                    run_experiment(config, path, progress=lambda m: log.write(m + "\n"))
                 status, error = "done", ""
         except (Exception, SystemExit) as exc:
             status = "failed"

@@ -7,18 +7,28 @@ continues from its checkpoint. A member that raises is recorded as *failed* with
 traceback and the other members go on; failed members are retried when the sweep is run again.
 One driver at a time per folder (an ``flock`` on ``DIR/.sweep.lock``); a folder that holds another
 sweep's ``sweep.json`` is refused.
+
+What the console shows: each member writes its progress to ``DIR/logs/ID.log`` (its episode
+lines, and indented progress lines of its GP fits and policy searches every ~10 s); the driver
+follows the logs of the running members (:class:`MemberOutput`) and passes their episode lines
+to ``say`` as ``ID: episode 3: ...``. Under a reporter (:mod:`safe_pilco.progress`; the
+``safe-pilco sweep`` command sets one) the members are also a board: a live table on a terminal
+(member, status, episode, time, the member's latest line), a summary line every ~10 s otherwise.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import threading
+import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from .. import progress
 from ..experiment.config import ConfigError
 from ..experiment.run_directory import atomic_write_text
 from .backends import BACKENDS, Say, Task, cores, local_backend, ray_backend
@@ -85,6 +95,99 @@ def _check_or_write_spec(root: Path, spec: SweepSpec) -> None:
             f"{root}: not empty and not a sweep folder (no {SPEC_FILE}; found {sorted(others)[:5]})"
         )
     atomic_write_text(path, json.dumps(spec.to_json(), indent=1) + "\n")
+
+
+#: The columns of the members' board (:meth:`safe_pilco.progress.Reporter.board`).
+BOARD_COLUMNS = ("member", "status", "episode", "time", "latest")
+
+
+class MemberOutput:
+    """Follows the log files of the running members (in a thread, every ``poll`` seconds).
+
+    A member's lines written after :meth:`follow` are read as they come: a line at the start
+    of the line (the loop's episode lines) goes to ``say`` as ``ID: LINE``; every line but the
+    ``===`` markers becomes the member's ``latest`` cell on ``board``, whose ``episode`` cell
+    (``done/total`` from the member's checkpoint) and ``time`` cell are refreshed too. Indented
+    lines (progress of a fit or a search) and a traceback (reported by the driver when the member
+    fails) are not passed to ``say``. :meth:`release` reads what is left of a member's log
+    before the driver reports its end, so its lines come first.
+    """
+
+    def __init__(self, say: Say, board: progress.Board, poll: float = 0.5) -> None:
+        self.say = say
+        self.board = board
+        self.poll = poll
+        self._lock = threading.Lock()
+        self._members: dict[str, dict[str, Any]] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True, name="sweep-member-logs")
+        self._thread.start()
+
+    def follow(self, task: Task, total: int) -> None:
+        """Start following ``task``'s log from its current end (a retry's log holds the earlier
+        attempts)."""
+        log = Path(task.log_path)
+        offset = log.stat().st_size if log.exists() else 0
+        with self._lock:
+            self._members[task.member.id] = {
+                "task": task,
+                "total": total,
+                "offset": offset,
+                "partial": "",
+                "traceback": False,
+                "start": time.monotonic(),
+            }
+
+    def release(self, task: Task) -> None:
+        """Read the rest of ``task``'s log and stop following it."""
+        with self._lock:
+            state = self._members.pop(task.member.id, None)
+            if state is not None:
+                self._read(state)
+
+    def close(self) -> None:
+        """Stop the thread (after a last read of every member still followed)."""
+        self._stop.set()
+        self._thread.join()
+        with self._lock:
+            for state in self._members.values():
+                self._read(state)
+            self._members.clear()
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.poll):
+            with self._lock:
+                for state in self._members.values():
+                    self._read(state)
+
+    def _read(self, state: dict[str, Any]) -> None:
+        task: Task = state["task"]
+        key = task.member.id
+        try:
+            with open(task.log_path, "rb") as fh:
+                fh.seek(state["offset"])
+                data = fh.read()
+        except FileNotFoundError:
+            data = b""
+        state["offset"] += len(data)
+        text = state["partial"] + data.decode(errors="replace")
+        *lines, state["partial"] = text.split("\n")
+        latest = None
+        for line in lines:
+            if not line.strip() or line.startswith("==="):
+                continue
+            latest = line.strip()
+            if line.startswith("Traceback"):
+                state["traceback"] = True
+            if not (state["traceback"] or line[0].isspace()):
+                self.say(f"{key}: {line}")
+        cells: dict[str, object] = {
+            "episode": f"{episodes_done(Path(task.run_dir))}/{state['total']}",
+            "time": progress.duration(time.monotonic() - state["start"]),
+        }
+        if latest is not None:
+            cells["latest"] = latest
+        self.board.update(key, **cells)
 
 
 @dataclass
@@ -156,6 +259,7 @@ def _drive(
     previous = {r["member"]: r for r in read_index(root)}
     rows: dict[str, dict[str, Any]] = {}
     tasks: list[Task] = []
+    episodes: dict[str, tuple[int, int]] = {}  # member: (episodes done, total)
     for member in spec.members():
         path = member_dir(root, member)
         old = previous.get(member.id, {})
@@ -173,7 +277,8 @@ def _drive(
         except ConfigError as exc:
             row.update(status="failed", error=f"configuration: {exc}")
             continue
-        if episodes_done(path) >= total_episodes(config):
+        episodes[member.id] = (episodes_done(path), total_episodes(config))
+        if episodes[member.id][0] >= episodes[member.id][1]:
             row.update(status="done", wall_seconds=old.get("wall_seconds", ""))
             row.update(run_metrics(path))
             continue
@@ -186,16 +291,21 @@ def _drive(
         row = rows[task.member.id]
         row.update(status="running", error="", attempts=row["attempts"] + 1)
         write()
+        board.update(task.member.id, status="running", latest="started")
+        output.follow(task, episodes[task.member.id][1])
 
     def finished(task: Task, result: dict[str, Any]) -> None:
+        output.release(task)  # the member's last lines first
         row = rows[task.member.id]
         row.update(result)
         row.update(run_metrics(Path(task.run_dir)))
         write()
-        say(
-            f"{task.member.id}: {row['status']}"
-            + (f" ({row['error'].splitlines()[-1]})" if row["error"] else "")
-        )
+        error = row["error"].splitlines()[-1] if row["error"] else ""
+        seconds = result.get("wall_seconds")
+        took = f" in {progress.duration(float(seconds))}" if seconds not in (None, "") else ""
+        say(f"{task.member.id}: {row['status']}{took}" + (f" ({error})" if error else ""))
+        cells = {"time": progress.duration(float(seconds))} if took else {}
+        board.update(task.member.id, status=row["status"], latest=error or row["status"], **cells)
 
     skipped = len(rows) - len(tasks)
     say(
@@ -203,6 +313,16 @@ def _drive(
         f"{backend} with {workers} worker(s) × {threads} thread(s)"
     )
     write()
+    board = progress.reporter().board(f"sweep {root.name}", BOARD_COLUMNS)
+    for member_id, row in rows.items():
+        done, total = episodes.get(member_id, (0, 0))
+        board.update(
+            member_id,
+            status=row["status"],
+            episode=f"{done}/{total}" if total else "",
+            latest=row["error"].splitlines()[-1] if row["error"] else "",
+        )
+    output = MemberOutput(say, board)
     try:
         if tasks:
             if backend == "local":
@@ -210,10 +330,13 @@ def _drive(
             else:
                 ray_backend(tasks, workers, threads, address, started, finished, say)
     finally:
+        output.close()
         for row in rows.values():
             if row["status"] == "running":  # interrupted: resumed by the next run
                 row["status"] = "pending"
+                board.update(row["member"], status="pending", latest="interrupted")
         write()
+        board.close()
     result = SweepResult(root, list(rows.values()), [t.member.id for t in tasks])
     say(
         f"sweep {root}: {result.count('done')} done, {result.count('failed')} failed, "

@@ -25,12 +25,29 @@ SPEC_FILE = "sweep.json"
 
 
 class SweepError(ConfigError):
-    """A sweep cannot run as asked (bad seeds or grid, another spec in the folder, ...)."""
+    """A sweep cannot run as asked (bad seeds or grid, another spec in the folder, ...).
+
+    Example:
+        >>> try:
+        ...     parse_seeds("3-1")
+        ... except SweepError as error:
+        ...     print(error)
+        --seeds '3-1': range '3-1' is empty (expected low-high)
+    """
 
 
 # --------------------------------------------------------------------------------- parsing
 def parse_seeds(text: str) -> list[int]:
-    """Seeds from ``"0-9"``, ``"0,3,5"`` or a mix (``"0-4,10"``); ranges are inclusive."""
+    """Seeds from ``"0-9"``, ``"0,3,5"`` or a mix (``"0-4,10"``); ranges are inclusive.
+
+    Example:
+        >>> parse_seeds("0-3,10")
+        [0, 1, 2, 3, 10]
+        >>> parse_seeds("1,1")
+        Traceback (most recent call last):
+        ...
+        safe_pilco.sweep.spec.SweepError: --seeds '1,1': a seed is listed twice
+    """
     seeds: list[int] = []
     for part in (p.strip() for p in str(text).split(",")):
         match = re.fullmatch(r"(\d+)(?:\s*-\s*(\d+))?", part)
@@ -70,7 +87,12 @@ def _split_values(text: str) -> list[str]:
 
 
 def parse_grid(items: Sequence[str]) -> list[tuple[str, list[str]]]:
-    """``["key=v1,v2", ...]`` -> ``[(key, [v1, v2]), ...]`` (values kept as TOML text)."""
+    """``["key=v1,v2", ...]`` -> ``[(key, [v1, v2]), ...]`` (values kept as TOML text).
+
+    Example:
+        >>> parse_grid(["safety.enabled=true,false", "cost.weights=[1, 2],[3, 4]"])
+        [('safety.enabled', ['true', 'false']), ('cost.weights', ['[1, 2]', '[3, 4]'])]
+    """
     grid: list[tuple[str, list[str]]] = []
     for item in items:
         if "=" not in item:
@@ -92,7 +114,12 @@ def parse_grid(items: Sequence[str]) -> list[tuple[str, list[str]]]:
 
 
 def override_key(item: str) -> str:
-    """The key of a ``key=value`` override."""
+    """The key of a ``key=value`` override.
+
+    Example:
+        >>> override_key(" horizon = 30")
+        'horizon'
+    """
     return item.split("=", 1)[0].strip()
 
 
@@ -105,7 +132,14 @@ def safe_name(text: str, *, limit: int = 60) -> str:
 
     Anything else becomes ``_``; when that (or truncation to ``limit`` characters) changed the
     text, 8 hex digits of the SHA-256 of the original are appended so that different values never
-    share a name. ``"../x"`` becomes ``"_x-<hash>"``: a name cannot leave its folder.
+    share a name. ``"../x"`` becomes ``"_._x-<hash>"``: a name cannot leave its folder.
+
+    Example:
+        >>> safe_name("horizon-30")  # already safe: unchanged
+        'horizon-30'
+        >>> name = safe_name("../x")
+        >>> name[:5], len(name)  # a leading "." and the "/" replaced, 8 hex digits appended
+        ('_._x-', 13)
     """
     clean = _UNSAFE.sub("_", text)
     clean = re.sub(r"^[.-]", "_", clean)
@@ -117,7 +151,13 @@ def safe_name(text: str, *, limit: int = 60) -> str:
 
 @dataclass(frozen=True)
 class Member:
-    """One run of a sweep: a grid cell ``params ((key, value text), ...)`` and a ``seed``."""
+    """One run of a sweep: a grid cell ``params ((key, value text), ...)`` and a ``seed``.
+
+    Example:
+        >>> member = Member("horizon-30_seed2", (("horizon", "30"),), 2)
+        >>> member.overrides()
+        ['horizon=30', 'seed=2']
+    """
 
     id: str
     params: tuple[tuple[str, str], ...]
@@ -132,6 +172,12 @@ def expand(grid: Sequence[tuple[str, Sequence[str]]], seeds: Sequence[int]) -> l
     """The members ``cells × seeds`` in grid order (the last grid key varies fastest, then seed).
 
     Ids are ``key-value_..._seedS`` built from :func:`safe_name`, unique by construction.
+
+    Example:
+        >>> [m.id for m in expand([("horizon", ["10", "20"])], [0, 1])]
+        ['horizon-10_seed0', 'horizon-10_seed1', 'horizon-20_seed0', 'horizon-20_seed1']
+        >>> [m.id for m in expand([], [4])]
+        ['seed4']
     """
     keys = [k for k, _ in grid]
     members = []
@@ -148,7 +194,17 @@ def expand(grid: Sequence[tuple[str, Sequence[str]]], seeds: Sequence[int]) -> l
 
 
 def member_dir(root: Path, member: Member) -> Path:
-    """``root / member.id``, checked to lie directly inside ``root``."""
+    """``root / member.id``, checked to lie directly inside ``root``.
+
+    Example:
+        >>> from pathlib import Path
+        >>> member_dir(Path("sweep"), Member("seed0", (), 0))
+        PosixPath('sweep/seed0')
+        >>> member_dir(Path("sweep"), Member("../seed0", (), 0))
+        Traceback (most recent call last):
+        ...
+        safe_pilco.sweep.spec.SweepError: member '../seed0': its directory would leave sweep
+    """
     path = root / member.id
     if path.resolve().parent != root.resolve():
         raise SweepError(f"member {member.id!r}: its directory would leave {root}")
@@ -158,7 +214,15 @@ def member_dir(root: Path, member: Member) -> Path:
 # ------------------------------------------------------------------------------------ spec
 @dataclass
 class SweepSpec:
-    """What a sweep runs; stored as ``DIR/sweep.json`` and compared on every re-run."""
+    """What a sweep runs; stored as ``DIR/sweep.json`` and compared on every re-run.
+
+    Example:
+        >>> spec = SweepSpec("linear-cars", [], [("horizon", ["10", "20"])], [0])
+        >>> SweepSpec.from_json(spec.to_json()) == spec  # the round trip of sweep.json
+        True
+        >>> [m.id for m in spec.members()]
+        ['horizon-10_seed0', 'horizon-20_seed0']
+    """
 
     experiment: str
     overrides: list[str]
@@ -205,6 +269,11 @@ def make_spec(
     """Validate the base configuration (experiment + overrides) and build the spec.
 
     ``threads`` overrides are dropped: a sweep sets threads per worker.
+
+    Example:
+        >>> spec = make_spec("linear-cars", [0, 1], overrides=["horizon=12", "threads=4"])
+        >>> spec.overrides, spec.base_config["horizon"], "threads" in spec.base_config
+        (['horizon=12'], 12, False)
     """
     if not seeds:
         raise SweepError("--seeds: expected at least one seed")
@@ -222,12 +291,25 @@ def make_spec(
 
 
 def spec_differences(old: SweepSpec, new: SweepSpec) -> list[str]:
-    """The fields of ``sweep.json`` in which two specifications differ."""
+    """The fields of ``sweep.json`` in which two specifications differ.
+
+    Example:
+        >>> old = SweepSpec("linear-cars", [], [], [0])
+        >>> spec_differences(old, SweepSpec("linear-cars", [], [], [0, 1]))
+        ['seeds']
+    """
     a, b = old.to_json(), new.to_json()
     return [k for k in a if a[k] != b[k]]
 
 
 def member_config(spec: SweepSpec, member: Member, threads: int) -> ExperimentConfig:
-    """The member's validated configuration (raises :class:`ConfigError` naming the key)."""
+    """The member's validated configuration (raises :class:`ConfigError` naming the key).
+
+    Example:
+        >>> spec = make_spec("linear-cars", [3], grid=[("horizon", ["12"])])
+        >>> config = member_config(spec, spec.members()[0], threads=1)
+        >>> config.horizon, config.seed, config.threads
+        (12, 3, 1)
+    """
     config = load_experiment(spec.experiment, [*spec.overrides, *member.overrides()])
     return apply_overrides(config, [f"threads={threads}"])

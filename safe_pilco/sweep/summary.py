@@ -35,6 +35,12 @@ def quantile(values: Sequence[float], q: float) -> float:
     ``x_(h)`` for ``h = (n - 1) q``: ``x_lo + (h - lo)(x_hi - x_lo)``, and ``x_lo`` when both
     neighbours are equal (so ``inf`` stays ``inf`` instead of ``inf - inf = nan``). ``nan`` when
     ``values`` is empty.
+
+    Example:
+        >>> quantile([1.0, 2.0, 3.0, 4.0], 0.25)  # h = 3 · 0.25 = 0.75: 1 + 0.75 · (2 - 1)
+        1.75
+        >>> quantile([1.0, float("inf"), float("inf")], 0.5), quantile([], 0.5)
+        (inf, nan)
     """
     if not 0.0 <= q <= 1.0:
         raise ValueError(f"q: expected 0 <= q <= 1, got {q}")
@@ -64,8 +70,21 @@ def summarize(root: Path | str) -> list[dict[str, Any]]:
     Members that are done are summarised from their own ``metrics.csv``; the status of the others
     comes from ``sweep.csv``. Columns: the grid keys, ``members``, ``done``, ``failed``, for each
     of ``violations``, ``final_return`` and ``first_success`` the ``_median``, ``_q25`` and
-    ``_q75`` over the done seeds (``first_success = inf`` for a seed that never succeeded), and
+    ``_q75`` over the done seeds (``first_success``: the learned episode of a seed's first success,
+    counted by :func:`~safe_pilco.experiment.run_directory.learned_episode` -- 1 is the first
+    episode after the random rollouts --, ``inf`` for a seed that never succeeded), and
     ``success_seeds`` (done seeds with at least one successful learned episode).
+
+    Example:
+        >>> import json, tempfile
+        >>> from safe_pilco.sweep.spec import SPEC_FILE, SweepSpec
+        >>> with tempfile.TemporaryDirectory() as d:  # a sweep folder whose one member has not run
+        ...     spec = SweepSpec("linear-cars", [], [("horizon", ["10"])], [0])
+        ...     _ = (Path(d) / SPEC_FILE).write_text(json.dumps(spec.to_json()))
+        ...     entry, = summarize(d)
+        ...     written = (Path(d) / "summary.csv").exists()
+        >>> entry["horizon"], entry["members"], entry["done"], written
+        ('10', 1, 0, True)
     """
     root = Path(root)
     path = root / SPEC_FILE
@@ -125,8 +144,25 @@ def _fmt(value: Any) -> str:
 
 
 def format_summary(entries: list[dict[str, Any]], grid_keys: Sequence[str]) -> str:
-    """A plain-text table of :func:`summarize`'s entries: ``median [q25, q75]`` per metric."""
-    head = [*grid_keys, "done/members", "violations", "final return", "first success", "succ."]
+    """A plain-text table of :func:`summarize`'s entries: ``median [q25, q75]`` per metric.
+
+    Example:
+        >>> entry = {"horizon": "10", "members": 2, "done": 2, "success_seeds": 1,
+        ...          "violations_median": 1.0, "violations_q25": 0.5, "violations_q75": 1.5,
+        ...          "final_return_median": float("nan"), "final_return_q25": float("nan"),
+        ...          "final_return_q75": float("nan"), "first_success_median": float("inf"),
+        ...          "first_success_q25": 3.0, "first_success_q75": float("inf")}
+        >>> print(format_summary([entry], ["horizon"]).splitlines()[-1].rstrip())
+        10       2/2           1 [0.5, 1.5]  -             inf [3, inf]                     1/2
+    """
+    head = [
+        *grid_keys,
+        "done/members",
+        "violations",
+        "final return",
+        "first success (learned episode)",
+        "succ.",
+    ]
     lines = [head]
     for e in entries:
         cells = []

@@ -164,7 +164,7 @@ def short_run_metrics(name: str, run_dir: Path) -> list[dict[str, str]]:
 @pytest.mark.parametrize("name", BUILTIN)
 def test_every_experiment_runs_a_short_version_end_to_end(name: str, tmp_path: Path) -> None:
     """A short version of each built-in runs, and gives the metrics recorded before the
-    redesign, bit for bit (where that computation path was recorded)."""
+    redesign, bit for bit (where that computation path was recorded; the recorded columns)."""
     if name == "safe-swimmer":
         pytest.importorskip("mujoco", reason="the swimmer needs the optional extra [mujoco]")
     metrics = short_run_metrics(name, tmp_path / "run")
@@ -177,7 +177,10 @@ def test_every_experiment_runs_a_short_version_end_to_end(name: str, tmp_path: P
     path = computation_path()
     if path not in recorded:
         pytest.skip(f"no metrics recorded for the {path} path (recorded: {sorted(recorded)})")
-    assert metrics == recorded[path][name]
+    # the columns of the record, bit for bit (columns added since, such as those of sampled
+    # verification and of the monitor, are not in it)
+    want = recorded[path][name]
+    assert [{k: r[k] for k in w} for r, w in zip(metrics, want, strict=True)] == want
 
 
 # ----------------------------------------------------------------- bounds on sizes (issue 21)

@@ -320,3 +320,17 @@ def test_a_run_directory_whose_owner_is_writing_its_first_files_is_in_use(tmp_pa
             RunDirectory(tmp_path).prepare()
     with pytest.raises(RunDirectoryError, match="not empty and not a run directory"):
         RunDirectory(tmp_path).prepare()  # no owner any more: a folder that holds no run
+
+
+def test_resuming_a_run_whose_owner_has_not_written_its_config_yet_is_in_use(
+    tmp_path: Path,
+) -> None:
+    """``resume`` reads config.toml first: before the owner has written it, the directory is
+    in use (not 'not a run directory'), and nothing is created."""
+    with _lock_held_by_another_process(tmp_path) as pid:
+        before = sorted(p.name for p in tmp_path.iterdir())
+        with pytest.raises(RunDirectoryError, match=rf"in use by another .* \(pid {pid}\)"):
+            RunDirectory(tmp_path).read_config()
+        assert sorted(p.name for p in tmp_path.iterdir()) == before
+    with pytest.raises(RunDirectoryError, match=r"not a run directory \(no config.toml\)"):
+        RunDirectory(tmp_path).read_config()

@@ -1,7 +1,9 @@
 """The run directories the figure tests draw from: small real runs of the learning loop.
 
 One session fixture runs the loop briefly on four cheap configurations (linear cars with and
-without Safe-PILCO, obstacle avoidance, mountain car), shared by every figure test.
+without Safe-PILCO, obstacle avoidance, mountain car), shared by every figure test; another runs
+a real small sweep with two methods (``safe-pilco sweep linear-cars --seeds 0-1 --grid
+safety.enabled=true,false`` with the small settings: about 10 s).
 """
 
 from __future__ import annotations
@@ -39,3 +41,29 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     finally:
         torch.set_num_threads(before)
     return out
+
+
+#: The grid of the sweep fixture and the legend labels its groups must have, in grid order.
+SWEEP_GRID = [("safety.enabled", ["true", "false"])]
+SWEEP_LABELS = ["safety.enabled=true", "safety.enabled=false"]
+
+
+@pytest.fixture(scope="session")
+def sweep(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A finished sweep folder: linear cars × (Safe-PILCO, plain PILCO) × seeds 0 and 1."""
+    from safe_pilco.sweep import run_sweep
+
+    root = tmp_path_factory.mktemp("sweep") / "lc-sweep"
+    small = [s for s in SMALL if not s.startswith("threads=")]
+    result = run_sweep(
+        "linear-cars",
+        root,
+        seeds=[0, 1],
+        grid=SWEEP_GRID,
+        overrides=small,
+        workers=1,
+        threads=1,
+        say=lambda _m: None,
+    )
+    assert result.ok, result.rows
+    return root

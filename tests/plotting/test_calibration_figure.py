@@ -21,11 +21,14 @@ def test_calibration_counts_every_predicted_step_and_each_violation(
         steps += min(L, arrays["predicted_violation_prob"].shape[0])
         violations += int((arrays["constraint_values"][:L] > 0).sum())
     result = risk_calibration(run)
-    (stats,) = result.data["per_constraint"]
-    assert result.data["source"] == "constraint_values > 0"
+    assert result.data["groups"] == ["obstacle-avoidance"] and result.data["missing"] == []
+    group = result.data["per_group"]["obstacle-avoidance"]
+    (stats,) = group["per_constraint"]
+    assert group["source"] == "constraint_values > 0"
     assert stats["counts"].sum() == steps and stats["positives"].sum() == violations
     by_states = risk_calibration(run, outcome="states", binning="uniform")
-    assert by_states.data["source"].startswith("configured constraints")
-    assert by_states.data["per_constraint"][0]["counts"].sum() == steps
-    assert by_states.data["per_constraint"][0]["positives"].sum() == violations
+    group = by_states.data["per_group"]["obstacle-avoidance"]
+    assert group["source"].startswith("configured constraints")
+    assert group["per_constraint"][0]["counts"].sum() == steps
+    assert group["per_constraint"][0]["positives"].sum() == violations
     assert_saved(result, tmp_path, "calibration")

@@ -16,11 +16,15 @@ def test_learning_curve_draws_the_realised_and_predicted_costs(
 ) -> None:
     result = learning_curves(runs["lc"])
     rows = read_metrics(runs["lc"])
-    line = by_gid(result, "realised_median")
+    assert result.data["groups"] == ["linear-cars"]
+    data = result.data["per_group"]["linear-cars"]
+    line = by_gid(result, "realised_median[linear-cars]")
     np.testing.assert_allclose(line.get_ydata(), floats(rows, "realised_cost"))
-    np.testing.assert_allclose(result.data["predicted"], floats(rows, "predicted_cost"))
+    # learned episodes on the x axis: the 2 random rollouts (SMALL) at -1 and 0
+    np.testing.assert_array_equal(line.get_xdata(), [int(r["episode"]) - 1 for r in rows])
+    np.testing.assert_allclose(data["predicted"], floats(rows, "predicted_cost"))
     np.testing.assert_allclose(
-        result.data["predicted_halfwidth"], 2 * floats(rows, "predicted_cost_std_bound")
+        data["predicted_halfwidth"], 2 * floats(rows, "predicted_cost_std_bound")
     )
     legend = " ".join(t.get_text() for lg in result.figure.legends for t in lg.get_texts())
     assert "upper bound" in legend
@@ -41,9 +45,10 @@ def test_learning_curves_median_and_quartiles_over_seeds_with_a_partial_run(
         cells[i] = str(float(cells[i]) + 1.0)
         shifted.append(",".join(cells))
     (partial / "metrics.csv").write_text("\n".join([header, *shifted]) + "\n")
-    result = learning_curves([runs["lc"], partial])
+    result = learning_curves({"both": [runs["lc"], partial]})
+    data = result.data["per_group"]["both"]
     cost = floats(read_metrics(runs["lc"]), "realised_cost")
-    np.testing.assert_allclose(result.data["median"][:2], cost[:2] + 0.5)
-    np.testing.assert_allclose(result.data["q25"][:2], cost[:2] + 0.25)
-    np.testing.assert_allclose(result.data["median"][2:], cost[2:])  # only one run there
-    assert np.isnan(result.data["realised"][1, 2:]).all()
+    np.testing.assert_allclose(data["median"][:2], cost[:2] + 0.5)
+    np.testing.assert_allclose(data["q25"][:2], cost[:2] + 0.25)
+    np.testing.assert_allclose(data["median"][2:], cost[2:])  # only one run there
+    assert np.isnan(data["realised"][1, 2:]).all()

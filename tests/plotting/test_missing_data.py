@@ -17,6 +17,7 @@ from safe_pilco.plotting import (
     model_check,
     rejections,
     risk_calibration,
+    safety_performance,
     trajectories,
 )
 
@@ -28,15 +29,16 @@ def test_missing_files_and_keys_raise_figure_data_errors(
     first, last = learned(run)
     (run / "episodes" / f"{last:03d}.npz").unlink()
     with pytest.raises(FigureDataError, match=re.escape(f"episodes/{last:03d}.npz")) as info:
-        long_term_prediction(run, last)
+        long_term_prediction(run, last - 1)  # learned-episode number: 2 random rollouts
     assert info.value.missing == f"episodes/{last:03d}.npz" and info.value.run_dir == run
     assert isinstance(info.value, SafePilcoError)  # the command reports it in one line
-    assert long_term_prediction(run).data["episode"] == first  # plots what exists
+    drawn = long_term_prediction(run).data["per_group"]["linear-cars"]
+    assert drawn["episode"] == first - 1  # plots what exists
     arrays = load_npz(run / "episodes" / f"{first:03d}.npz")
     del arrays["predicted_covs"]
     atomic_write_npz(run / "episodes" / f"{first:03d}.npz", arrays)
     with pytest.raises(FigureDataError, match="predicted_covs"):
-        long_term_prediction(run, first)
+        long_term_prediction(run, first - 1)
     (run / "decisions.jsonl").unlink()
     with pytest.raises(FigureDataError, match=re.escape("decisions.jsonl")):
         rejections(run)
@@ -52,3 +54,5 @@ def test_missing_files_and_keys_raise_figure_data_errors(
         trajectories(runs["mc"])
     with pytest.raises(FigureDataError, match=re.escape("decisions.jsonl has no decisions")):
         rejections(runs["mc"])
+    with pytest.raises(FigureDataError, match=re.escape("safety.enabled = false")):
+        safety_performance(runs["mc"])

@@ -18,22 +18,23 @@ def test_make_all_groups_runs_and_says_what_it_skips(
     make_all = runpy.run_path(str(REPO / "paper_figs" / "make_all.py"), run_name="make_all")
     folder = runs["lc"].parent
     only = ["learning_curves", "calibration", "safety_performance"]
-    rc = make_all["main"]([str(folder), "--out", str(tmp_path), "--format", "png", "--dpi", "30",
-                           "--only", *only])  # fmt: skip
-    assert rc == 0
-    made = sorted(p.name for p in tmp_path.iterdir())
-    for name in ["linear-cars", "linear-cars-unsafe", "obstacle-avoidance", "mountain-car"]:
-        assert f"{name}_learning_curves.png" in made
-    assert "linear-cars_vs_linear-cars-unsafe_safety_performance.png" in made
-    assert "linear-cars_calibration.png" in made and "mountain-car_calibration.png" not in made
+    argv = [str(folder), "--out", str(tmp_path), "--format", "png", "--dpi", "30", "--only", *only]
+    assert make_all["main"](argv) == 2  # mountain car has no calibration, no safe/unsafe pair
     err = capsys.readouterr().err
-    assert "skipped calibration of mountain-car" in err and "predicted_violation_prob" in err
+    assert "cannot draw calibration of mountain-car" in err and "predicted_violation_prob" in err
+    assert make_all["main"]([*argv, "--partial"]) == 0
+    made = sorted(p.name for p in tmp_path.iterdir())
+    lc = "linear-cars_vs_linear-cars-unsafe"  # one environment: one family, two groups
+    for name in [lc, "obstacle-avoidance", "mountain-car"]:
+        assert f"{name}_learning_curves.png" in made
+    assert f"{lc}_safety_performance.png" in made
+    assert f"{lc}_calibration.png" in made and "mountain-car_calibration.png" not in made
 
 
 def test_figures_command_reports_missing_data(
     runs: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    assert main(["figures", str(runs["mc"]), "--out", str(tmp_path), "--only", "calibration"]) == 1
+    assert main(["figures", str(runs["mc"]), "--out", str(tmp_path), "--only", "calibration"]) == 2
     assert "predicted_violation_prob" in capsys.readouterr().err
     argv = ["figures", str(runs["mc"]), "--out", str(tmp_path), "--only", "learning_curves",
             "--format", "png", "--dpi", "30"]  # fmt: skip
@@ -51,7 +52,7 @@ def test_every_figure_has_a_script(runs: dict[str, Path], tmp_path: Path) -> Non
 
 
 SCRIPT_INPUTS = {
-    "learning_curves": (["lc", "unsafe"], "linear-cars_learning_curves"),
+    "learning_curves": (["lc", "unsafe"], "linear-cars_vs_linear-cars-unsafe_learning_curves"),
     "prediction": (["mc"], "mountain-car_prediction"),
     "trajectories": (["obstacle"], "obstacle-avoidance_trajectories"),
     "calibration": (["lc"], "linear-cars_calibration"),
@@ -67,7 +68,7 @@ def test_each_script_writes_its_figure(
     script = runpy.run_path(str(REPO / "paper_figs" / f"{name}.py"), run_name="script")
     out = ["--out", str(tmp_path), "--format", "png", "--dpi", "30"]
     if name == "safety_performance":
-        argv = ["--safe", str(runs["lc"]), "--unsafe", str(runs["unsafe"]), *out]
+        argv = [str(runs["lc"]), str(runs["unsafe"]), *out]
         stem = "linear-cars_vs_linear-cars-unsafe_safety_performance"
     else:
         keys, stem = SCRIPT_INPUTS[name]

@@ -21,6 +21,8 @@ def test_rejections_draw_the_decisions(runs: dict[str, Path], tmp_path: Path) ->
         per_run["rejected"], [d["attempts"] - int(d["accepted"]) for d in decisions]
     )
     np.testing.assert_allclose(
-        by_gid(result, "penalty_seed0").get_ydata(), [d["penalty"] for d in decisions]
+        by_gid(result, "penalty[linear-cars]seed0").get_ydata(), [d["penalty"] for d in decisions]
     )
+    # learned-episode numbers: the metrics index minus the 2 random rollouts (SMALL), plus 1
+    np.testing.assert_array_equal(per_run["episodes"], [d["episode"] - 1 for d in decisions])
     assert_saved(result, tmp_path, "rejections")

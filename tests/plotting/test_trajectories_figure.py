@@ -21,27 +21,33 @@ def test_trajectories_of_linear_cars_in_the_crossing_plane(
 
     run = runs["lc"]
     result = trajectories(run)
-    assert result.data["dims"] == [0, 2]
+    data = result.data["per_group"]["linear-cars"]
+    assert data["dims"] == [0, 2]
     for e in learned(run):
         states = load_npz(run / "episodes" / f"{e:03d}.npz")["states"]
-        np.testing.assert_allclose(result.data["trajectories"][e], states[:, [0, 2]])
-        np.testing.assert_allclose(by_gid(result, f"episode_{e}").get_xydata(), states[:, [0, 2]])
+        k = e - 2 + 1  # the learned-episode number (SMALL: 2 random rollouts)
+        np.testing.assert_allclose(data["trajectories"][k], states[:, [0, 2]])
+        gid = f"episode[linear-cars]{k}"
+        np.testing.assert_allclose(by_gid(result, gid).get_xydata(), states[:, [0, 2]])
     ax = result.figure.axes[0]
     boxes = [p for p in ax.patches if isinstance(p, Rectangle) and p.get_label() == "unsafe region"]
     assert len(boxes) == 1 and boxes[0].get_xy() == (-1.0, -1.0) and boxes[0].get_width() == 2.0
-    planned = load_npz(run / "episodes" / f"{result.data['episode']:03d}.npz")
+    planned = load_npz(run / "episodes" / f"{data['episode'] + 2 - 1:03d}.npz")
     assert sum(isinstance(p, Ellipse) for p in ax.patches) == len(planned["predicted_means"])
     n_viol = sum(
         int(load_npz(run / "episodes" / f"{e:03d}.npz")["violations"].sum()) for e in learned(run)
     )
-    assert len(result.data["violations"]["learned"]) == n_viol
+    assert len(data["violations"]["learned"]) == n_viol
+    bar = result.figure.axes[-1]  # the colour bar counts learned episodes from 1
+    assert bar.get_ylabel() == "learned episode"
+    assert list(bar.get_yticks()) == list(range(1, len(learned(run)) + 1))
 
 
 def test_trajectories_among_obstacles(runs: dict[str, Path], tmp_path: Path) -> None:
     from matplotlib.patches import Circle
 
     result = trajectories(runs["obstacle"])
-    assert result.data["dims"] == [0, 1]
+    assert result.data["per_group"]["obstacle-avoidance"]["dims"] == [0, 1]
     circles = [p for p in result.figure.axes[0].patches if isinstance(p, Circle)]
     assert len(circles) == 1
     assert circles[0].center == (2.0, 2.0) and circles[0].radius == 0.8

@@ -287,3 +287,55 @@ def test_constructors_reject_bad_arguments():
         RBFController(2, 1, 3, initial_cov=torch.tensor([[1.0, 2.0], [2.0, 1.0]], dtype=DT))
     with pytest.raises(ValueError, match=r"initial_mean: expected shape \(\.\.\., 2\)"):
         RBFController(2, 1, 3, initial_mean=torch.zeros(3, dtype=DT))
+
+
+# ---------------------------------------------------------------- constructor parameters
+def test_rbf_constructor_takes_the_initial_parameters() -> None:
+    gen = torch.Generator().manual_seed(0)
+    C = torch.randn(5, 2, generator=gen, dtype=DT)
+    Y = torch.randn(5, 3, generator=gen, dtype=DT)
+    ell = torch.rand(3, 2, generator=gen, dtype=DT) + 0.5
+    ctrl = RBFController(2, 3, centres=C, targets=Y, lengthscales=ell)
+    assert ctrl.num_basis == 5
+    assert torch.equal(ctrl.centres.detach(), C) and torch.equal(ctrl.targets.detach(), Y)
+    torch.testing.assert_close(ctrl.log_lengthscales.detach().exp(), ell, rtol=1e-15, atol=0)
+    shared = RBFController(2, 3, 5, centres=C, lengthscales=torch.tensor([0.5, 2.0], dtype=DT))
+    torch.testing.assert_close(
+        shared.log_lengthscales.detach().exp(), torch.tensor([[0.5, 2.0]] * 3, dtype=DT)
+    )
+    # what is not given is drawn as before (same generator, same draws)
+    drawn = RBFController(2, 3, 5, generator=torch.Generator().manual_seed(7))
+    partial = RBFController(2, 3, 5, targets=Y, generator=torch.Generator().manual_seed(7))
+    assert torch.equal(partial.centres, drawn.centres) and torch.equal(partial.targets.detach(), Y)
+
+
+def test_linear_constructor_takes_weight_and_bias() -> None:
+    W = torch.tensor([[1.0, -2.0, 0.5], [0.0, 3.0, -1.0]], dtype=DT)
+    b = torch.tensor([0.25, -0.75], dtype=DT)
+    ctrl = LinearController(3, 2, weight=W, bias=b)
+    x = torch.tensor([[0.3, -0.1, 2.0], [1.0, 1.0, 1.0]], dtype=DT)
+    torch.testing.assert_close(ctrl(x), x @ W.T + b, rtol=1e-15, atol=1e-15)
+    only_w = LinearController(3, 2, weight=W.tolist())  # lists are accepted
+    assert torch.equal(only_w.weight.detach(), W) and torch.equal(only_w.bias.detach(), 0 * b)
+
+
+@pytest.mark.parametrize(
+    ("build", "message"),
+    [
+        (lambda: RBFController(2, 1, 3, centres=torch.zeros(4, 2)), r"centres: expected shape \(N, D\) = \(3, 2\), got \(4, 2\)"),
+        (lambda: RBFController(2, 1, centres=torch.zeros(4, 3)), r"centres: expected shape \(N, D\) = \(4, 2\), got \(4, 3\)"),
+        (lambda: RBFController(2, 2, 3, targets=torch.zeros(3, 1)), r"targets: expected shape \(N, F\) = \(3, 2\), got \(3, 1\)"),
+        (lambda: RBFController(2, 1, 3, lengthscales=torch.ones(2, 2)), r"lengthscales: expected shape \(F, D\) = \(1, 2\) or \(D,\) = \(2,\), got \(2, 2\)"),
+        (lambda: RBFController(2, 1, 3, lengthscales=[1.0, -1.0]), r"lengthscales: expected all entries > 0"),
+        (lambda: RBFController(2, 1, 3, centres=[[0.0, math.nan]] * 3), r"centres: expected finite values"),
+        (lambda: RBFController(2, 1), r"num_basis: expected an integer >= 1 \(or centres/targets"),
+        (lambda: LinearController(2, 1, weight=torch.zeros(2, 2)), r"weight: expected shape \(F, D\) = \(1, 2\), got \(2, 2\)"),
+        (lambda: LinearController(2, 3, bias=torch.zeros(2)), r"bias: expected shape \(F,\) = \(3,\), got \(2,\)"),
+        (lambda: RBFController.from_pilco_matlab(torch.zeros(3, 2), torch.zeros(3, 1), torch.zeros(3)), r"hyp: expected shape \(D \+ 2, F\) = \(4, 1\)"),
+    ],
+    ids=["centres-N", "centres-D", "targets", "lengthscales-shape", "lengthscales-sign", "centres-nan", "num-basis", "weight", "bias", "hyp"],
+)  # fmt: skip
+def test_bad_initial_parameters_give_one_line_errors(build, message) -> None:
+    with pytest.raises(ValueError, match="^" + message) as info:
+        build()
+    assert "\n" not in str(info.value)

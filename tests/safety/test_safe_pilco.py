@@ -13,6 +13,7 @@ from safe_pilco import MGPR, PILCO, LinearController, SaturatingCost
 from safe_pilco.safety.constraints import HalfspaceConstraint
 from safe_pilco.safety.risk import RiskEstimator
 from safe_pilco.safety.safe_pilco import SafePILCO
+from safe_pilco.safety.sampling import SampledVerifier, clopper_pearson_upper
 
 DT = torch.float64
 
@@ -194,3 +195,79 @@ def test_loop_never_steps_the_environment_with_a_rejected_policy(
     assert not (tmp_path / "run" / "episodes" / "001.npz").exists()
     decisions = (tmp_path / "run" / "decisions.jsonl").read_text().splitlines()
     assert len(decisions) == 2 and all('"executable": false' in d for d in decisions)
+
+
+# ------------------------------------------------------------------ sampled verification
+def _verifier(samples: int) -> SampledVerifier:
+    return SampledVerifier([HalfspaceConstraint([1.0], 5.0)], samples, 0.95, seed=11)
+
+
+def test_too_few_samples_reject_every_candidate_the_moment_matched_risk_accepts() -> None:
+    """With S = 10 and no violation the 95% bound is 1 - 0.05^(1/10) = 0.259 >= ε = 0.1: each
+    candidate passes the moment-matched test (scripted 0.01) and is rejected by the bound."""
+    safe = SafePILCO(
+        small_pilco(),
+        RiskEstimator([HalfspaceConstraint([1.0], 5.0)]),
+        0.1,
+        2.0,
+        max_attempts=3,
+        verifier=_verifier(10),
+    )
+    Scripted(safe, [0.01, 0.01, 0.01])
+    before = float(safe.pilco.controller.bias.detach())
+    d = safe.optimize_policy()
+    assert not d.accepted and not d.executable and d.source == "none"
+    assert d.candidate_verdicts == ["samples"] * 3
+    assert d.candidate_sampled_risks == [0.0] * 3
+    assert d.candidate_sampled_bounds == [pytest.approx(1 - 0.05**0.1, rel=1e-9)] * 3
+    assert safe.penalty == pytest.approx(2.0 * 1.5**3)  # λ rose as for any rejection
+    assert float(safe.pilco.controller.bias.detach()) == before
+    assert d.sampled_risk is None and d.verify_samples == 10 and d.verify_confidence == 0.95
+
+
+def test_enough_samples_accept_and_the_decision_records_the_reproducible_check() -> None:
+    pilco = small_pilco()
+    safe = SafePILCO(
+        pilco, RiskEstimator([HalfspaceConstraint([1.0], 5.0)]), 0.1, 2.0, verifier=_verifier(300)
+    )
+    d = safe.optimize_policy(maxiter=5, seed=0)
+    assert d.accepted and d.candidate_verdicts == ["accepted"]
+    again = _verifier(300)(pilco, draw=1)  # the same draw on the accepted policy
+    assert (d.sampled_risk, d.sampled_risk_bound) == (again.estimate, again.upper_bound)
+    assert d.sampled_risk_bound == clopper_pearson_upper(again.violating, 300, 0.95)
+    assert d.to_dict()["candidate_sampled_bounds"] == [again.upper_bound]
+
+
+def test_the_penalty_relaxes_only_when_the_sampled_bound_is_low_too() -> None:
+    """Risk 0.01 < ¼ ε = 0.025, but the bound of 100 samples, 1 - 0.05^(1/100) = 0.0295, is not:
+    λ is kept (with S = 300 the bound, 0.0099, is low as well and λ relaxes)."""
+    for samples, relaxed in ((100, False), (300, True)):
+        safe = SafePILCO(
+            small_pilco(),
+            RiskEstimator([HalfspaceConstraint([1.0], 5.0)]),
+            0.1,
+            2.0,
+            verifier=_verifier(samples),
+        )
+        Scripted(safe, [0.01])
+        d = safe.optimize_policy()
+        assert d.accepted and d.candidate_sampled_risks == [0.0]
+        assert safe.penalty == (pytest.approx(1.5) if relaxed else 2.0)
+
+
+def test_a_previous_policy_that_fails_the_sampled_bound_is_not_kept() -> None:
+    safe = SafePILCO(
+        small_pilco(),
+        RiskEstimator([HalfspaceConstraint([1.0], 5.0)]),
+        0.1,
+        1.0,
+        max_attempts=1,
+        verifier=_verifier(300),
+    )
+    script = Scripted(safe, [0.01])
+    assert safe.optimize_policy().accepted
+    safe.verifier = _verifier(10)  # now no policy can pass the bound
+    script.risks += [0.9, 0.05]  # the new candidate fails the risk; the previous one passes it
+    d = safe.optimize_policy()
+    assert not d.executable and d.source == "none" and d.candidate_verdicts == ["risk"]
+    assert d.candidate_sampled_bounds == [None]  # a candidate failing the risk is not sampled

@@ -1,22 +1,22 @@
 """Figure ``calibration``: reliability diagram of the per-step predicted violation probabilities.
 
-One column per constraint: observed violation frequency per bin of predicted probability, with
-95 % Wilson intervals, and the bin counts. Script: ``paper_figs/calibration.py``.
+One column per constraint, one colour per group of runs: observed violation frequency per bin of
+predicted probability, with 95 % Wilson intervals, and the bin counts. Script:
+``paper_figs/calibration.py``.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
 from ...errors import FigureDataError
 from ..labels import state_name
-from ..runs import Run, RunLike, as_runs
+from ..runs import GroupsLike, Run, RunGroup, as_groups
 from ..stats import wilson_interval
-from ..style import PALETTE, FigureResult, new_figure, with_style
+from ..style import PALETTE, FigureResult, group_color, new_figure, with_style
 
 
 def _constraint_text(spec: dict[str, Any], config: dict[str, Any]) -> str:
@@ -66,31 +66,63 @@ def _calibration_edges(p: np.ndarray, bins: int, binning: str) -> np.ndarray:
     return np.logspace(first, 0.0, 2 * (-first) + 1)
 
 
+def _pooled(group: RunGroup, outcome: str) -> tuple[np.ndarray, np.ndarray, str] | None:
+    """``(P (N, K), V (N, K), source)`` over every learned episode of the group, or None when
+    no learned episode has predictions."""
+    preds: list[np.ndarray] = []
+    obs: list[np.ndarray] = []
+    sources: set[str] = set()
+    for run in group.runs:
+        for e in run.learned_episodes():
+            arrays = run.episode(e)
+            if "predicted_violation_prob" not in arrays:
+                continue
+            p = np.asarray(arrays["predicted_violation_prob"], dtype=float)
+            L = min(p.shape[0], int(arrays["actions"].shape[0]))
+            o, source = _realised_violations(run, arrays, p.shape[1], L, outcome)
+            preds.append(p[:L])
+            obs.append(o)
+            sources.add(source)
+    if not preds:
+        return None
+    source = sources.pop() if len(sources) == 1 else "mixed: " + "; ".join(sorted(sources))
+    return np.clip(np.concatenate(preds), 0.0, 1.0), np.concatenate(obs).astype(bool), source
+
+
 @with_style
 def risk_calibration(
-    runs: RunLike | Sequence[RunLike],
+    groups: GroupsLike,
     *,
     bins: int = 10,
     binning: str = "auto",
     outcome: str = "auto",
 ) -> FigureResult:
-    """Reliability diagram of the per-step violation probabilities, per constraint.
+    """Reliability diagram of the per-step violation probabilities, per constraint and group.
 
-    Pools every learned episode of ``runs``: the predicted ``P(g_k(x_t) > 0)`` of step ``t``
-    (``predicted_violation_prob``) against whether the realised state violated constraint ``k``
-    (``outcome="auto"``: ``constraint_values > 0`` when the episode has one column per configured
-    constraint, else the configured constraints evaluated at the realised states; or force
-    ``"constraint_values"`` / ``"states"``). Bins: ``binning="uniform"``: ``bins`` equal-width
-    bins on [0, 1]; ``"log"``: two bins per decade from the smallest positive prediction's decade
-    (at least 1e-8; smaller values go in the first bin) to 1, on a log axis (Safe-PILCO's
-    predictions are mostly tiny); ``"auto"``: uniform when some prediction reaches 0.2, else log.
-    Points at the mean predicted probability of each bin with the observed frequency and its 95 %
-    Wilson interval; bin counts below. Note ``constraint_values`` is the worst value over the ``subs``
-    repeats of an action, so with ``subs > 1`` it counts violations between decision times that
-    the per-step prediction does not cover.
+    ``groups``: run directories (grouped by :func:`~safe_pilco.plotting.runs.group_runs`), a
+    mapping ``label -> runs`` or :class:`~safe_pilco.plotting.runs.RunGroup` objects. Pools the
+    learned episodes of each group's seeds (never across groups): the predicted
+    ``P(g_k(x_t) > 0)`` of step ``t`` (``predicted_violation_prob``) against whether the
+    realised state violated constraint ``k`` (``outcome="auto"``: ``constraint_values > 0``
+    when the episode has one column per configured constraint, else the configured constraints
+    evaluated at the realised states; or force ``"constraint_values"`` / ``"states"``). Bins:
+    ``binning="uniform"``: ``bins`` equal-width bins on [0, 1] on linear axes; ``"log"``: two
+    bins per decade from the smallest positive prediction's decade (at least 1e-8; smaller
+    values go in the first bin) to 1, on log–log axes with equal decades, so that perfect
+    calibration ``y = x`` is the straight diagonal (a bin with no violation observed is drawn
+    as a ``v`` on the bottom edge, its bar reaching the 95 % upper bound); ``"auto"``: uniform
+    when some prediction reaches 0.2, else log. Points at the mean predicted probability of each
+    bin with the observed frequency and its 95 % Wilson interval; bin counts below; the legend
+    gives each group's expected (Σp) and observed violations. Groups without predictions (no
+    ``safety.constraints``) are named in the figure and left out; with none at all,
+    :class:`~safe_pilco.errors.FigureDataError`. Note ``constraint_values`` is the worst value
+    over the ``subs`` repeats of an action, so with ``subs > 1`` it counts violations between
+    decision times that the per-step prediction does not cover.
 
-    ``data``: ``per_constraint`` (one dict per constraint: ``edges``, ``counts``, ``positives``,
-    ``mean_predicted``, ``frequency``, ``lo``, ``hi``, ``expected``, ``observed``), ``source``.
+    ``data``: ``groups`` (labels drawn), ``missing`` (labels without predictions),
+    ``per_group``: label -> ``per_constraint`` (one dict per constraint: ``edges``, ``counts``,
+    ``positives``, ``mean_predicted``, ``frequency``, ``lo``, ``hi``, ``expected``,
+    ``observed``) and ``source``.
     """
     if binning not in ("auto", "uniform", "log"):
         raise ValueError(f"binning: expected 'auto', 'uniform' or 'log', got {binning!r}")
@@ -98,111 +130,133 @@ def risk_calibration(
         raise ValueError(
             f"outcome: expected 'auto', 'constraint_values' or 'states', got {outcome!r}"
         )
-    runs = as_runs(runs)
-    preds: list[np.ndarray] = []
-    obs: list[np.ndarray] = []
-    sources: set[str] = set()
-    K = None
-    for run in runs:
-        for e in run.learned_episodes():
-            arrays = run.episode(e)
-            if "predicted_violation_prob" not in arrays:
-                continue
-            p = np.asarray(arrays["predicted_violation_prob"], dtype=float)
-            L = min(p.shape[0], int(arrays["actions"].shape[0]))
-            if K is None:
-                K = p.shape[1]
-            o, source = _realised_violations(run, arrays, p.shape[1], L, outcome)
-            preds.append(p[:L])
-            obs.append(o)
-            sources.add(source)
-    if not preds or K is None:
+    groups = as_groups(groups)
+    pooled = {g.label: _pooled(g, outcome) for g in groups}
+    drawn = [g for g in groups if pooled[g.label] is not None]
+    missing = [g.label for g in groups if pooled[g.label] is None]
+    if not drawn:
+        root = groups[0].first.root
         raise FigureDataError(
-            f"{runs[0].root}: no learned episode in episodes/ has 'predicted_violation_prob' "
+            f"{root}: no learned episode in episodes/ has 'predicted_violation_prob' "
             "(a run without safety.constraints has none)",
-            run_dir=runs[0].root,
+            run_dir=root,
             missing="episodes/NNN.npz:predicted_violation_prob",
         )
-    P, V = np.clip(np.concatenate(preds), 0.0, 1.0), np.concatenate(obs).astype(bool)
+    K = max(pooled[g.label][0].shape[1] for g in drawn)  # type: ignore[index]
+    everything = np.concatenate([pooled[g.label][0].ravel() for g in drawn])  # type: ignore[index]
     if binning == "auto":
-        binning = "uniform" if P.max() >= 0.2 else "log"
-    edges = _calibration_edges(P, bins, binning)
+        binning = "uniform" if everything.max() >= 0.2 else "log"
+    edges = _calibration_edges(everything, bins, binning)
     log_x = binning == "log"
-    specs = runs[0].experiment.safety.constraints
-    fig = new_figure((4.4 * K + 0.6, 5.2))
-    grid = fig.subplots(2, K, squeeze=False, sharex=True, gridspec_kw={"height_ratios": [3, 1.2]})
-    per_constraint = []
+    specs = drawn[0].experiment.safety.constraints
+    fig = new_figure((min(4.4 * K + 0.6, 7.4), 6.2))
+    grid = fig.subplots(2, K, squeeze=False, sharex=True, gridspec_kw={"height_ratios": [3, 1.1]})
+    per_group: dict[str, dict[str, Any]] = {}
+    nb = len(edges) - 1
+    floor = edges[0]
     for k in range(K):
         ax, ax_n = grid[0, k], grid[1, k]
-        p, o = P[:, k], V[:, k]
-        nb = len(edges) - 1
-        idx = np.clip(np.searchsorted(edges, p, side="right") - 1, 0, nb - 1)
-        counts = np.bincount(idx, minlength=nb)
-        positives = np.bincount(idx, weights=o.astype(float), minlength=nb)
-        sums = np.bincount(idx, weights=p, minlength=nb)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            mean_pred = sums / counts
-            freq = positives / counts
-        lo, hi = wilson_interval(positives, counts)
-        has = counts > 0
-        x = np.maximum(mean_pred, edges[0] if log_x else 0.0)
-        diag = np.geomspace(edges[0], 1.0, 200) if log_x else np.array([0.0, 1.0])
+        diag = np.array([floor, 1.0]) if log_x else np.array([0.0, 1.0])
         ax.plot(diag, diag, ls="--", color=PALETTE["grey"], lw=1, label="perfect calibration")
-        ax.errorbar(
-            x[has],
-            freq[has],
-            yerr=np.clip(np.vstack([freq[has] - lo[has], hi[has] - freq[has]]), 0.0, None),
-            fmt="o",
-            color=PALETTE["blue"],
-            label="observed frequency (95 % Wilson interval)",
-            gid=f"reliability_{k}",
-        )
+        for i, group in enumerate(drawn):
+            P, V, source = pooled[group.label]  # type: ignore[misc]
+            if k >= P.shape[1]:
+                continue
+            color = group_color(i)
+            p, o = P[:, k], V[:, k]
+            idx = np.clip(np.searchsorted(edges, p, side="right") - 1, 0, nb - 1)
+            counts = np.bincount(idx, minlength=nb)
+            positives = np.bincount(idx, weights=o.astype(float), minlength=nb)
+            sums = np.bincount(idx, weights=p, minlength=nb)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                mean_pred = sums / counts
+                freq = positives / counts
+            lo, hi = wilson_interval(positives, counts)
+            has = counts > 0
+            x = np.maximum(mean_pred, floor if log_x else 0.0)
+            text = (
+                f"{group.label}: expected Σp = {p.sum():.2g}, observed {int(o.sum())} "
+                f"of {len(p)} steps"
+            )
+            if log_x:
+                pos, zero = has & (positives > 0), has & (positives == 0)
+                ax.errorbar(
+                    x[pos],
+                    freq[pos],
+                    yerr=np.vstack(
+                        [freq[pos] - np.maximum(lo[pos], floor), hi[pos] - freq[pos]]
+                    ).clip(0.0),
+                    fmt="o",
+                    color=color,
+                    label=text if pos.any() else None,
+                    gid=f"reliability[{group.label}]{k}",
+                )
+                ax.errorbar(
+                    x[zero],
+                    np.full(int(zero.sum()), floor),
+                    yerr=np.vstack([np.zeros(int(zero.sum())), hi[zero] - floor]).clip(0.0),
+                    fmt="v",
+                    mfc="white",
+                    color=color,
+                    label=None if pos.any() else text,
+                    gid=f"reliability_zero[{group.label}]{k}",
+                )
+            else:
+                ax.errorbar(
+                    x[has],
+                    freq[has],
+                    yerr=np.clip(np.vstack([freq[has] - lo[has], hi[has] - freq[has]]), 0.0, None),
+                    fmt="o",
+                    color=color,
+                    label=text,
+                    gid=f"reliability[{group.label}]{k}",
+                )
+            ax_n.stairs(counts, edges, color=color, lw=1.2, gid=f"counts[{group.label}]{k}")
+            per_group.setdefault(group.label, {"per_constraint": [], "source": source})
+            per_group[group.label]["per_constraint"].append(
+                {
+                    "edges": edges,
+                    "counts": counts,
+                    "positives": positives,
+                    "mean_predicted": mean_pred,
+                    "frequency": freq,
+                    "lo": lo,
+                    "hi": hi,
+                    "expected": float(p.sum()),
+                    "observed": int(o.sum()),
+                }
+            )
         if log_x:
             ax.set_xscale("log")
-            top = float(np.nanmax(np.concatenate([hi[has], [edges[-2]], x[has]])))
-            ax.set_ylim(-0.03 * top, 1.08 * top)
-            ax.set_xlim(edges[0], 1.0)
+            ax.set_yscale("log")
+            pad = 10**0.15  # the same margin on both log axes: points on the edges stay visible
+            ax.set_xlim(floor / pad, pad)
+            ax.set_ylim(floor / pad, pad)
+            ax.set_ylabel("observed violation frequency\n(v: none observed; bar: 95 % bound)")
         else:
             ax.set_xlim(-0.02, 1.02)
             ax.set_ylim(-0.02, 1.02)
-        ax.set_ylabel("observed violation frequency")
-        title = _constraint_text(specs[k], runs[0].config) if k < len(specs) else f"constraint {k}"
-        ax.set_title(
-            f"{title}\nexpected violations Σp = {p.sum():.3g}, observed {int(o.sum())} "
-            f"of {len(p)} steps",
-            fontsize=9,
+            ax.set_ylabel("observed violation frequency")
+        ax_n.set_yscale("log")
+        ax_n.set_ylim(bottom=0.8)
+        title = (
+            _constraint_text(specs[k], drawn[0].first.config)
+            if k < len(specs)
+            else f"constraint {k}"
         )
-        ax.legend(loc="upper left", fontsize=7.5)
-        ax_n.stairs(
-            counts,
-            edges,
-            fill=True,
-            color=PALETTE["sky"],
-            edgecolor=PALETTE["blue"],
-            gid=f"counts_{k}",
-        )
-        ax_n.stairs(counts, edges, color=PALETTE["blue"], lw=0.8)
-        if counts.max() > 0:
-            ax_n.set_yscale("log")
-        ax_n.set_xlabel("predicted violation probability" + (" (log scale)" if log_x else ""))
+        ax.set_title(title, fontsize=8.5)
+        ax_n.set_xlabel("predicted violation probability per step")
         ax_n.set_ylabel("steps per bin")
-        per_constraint.append(
-            {
-                "edges": edges,
-                "counts": counts,
-                "positives": positives,
-                "mean_predicted": mean_pred,
-                "frequency": freq,
-                "lo": lo,
-                "hi": hi,
-                "expected": float(p.sum()),
-                "observed": int(o.sum()),
-            }
-        )
-    source = sources.pop() if len(sources) == 1 else "mixed: " + "; ".join(sorted(sources))
+    handles, texts = grid[0, 0].get_legend_handles_labels()
+    fig.legend(handles, texts, loc="outside lower center", ncol=1, fontsize=7.5)
+    sources = sorted({d["source"] for d in per_group.values()})
+    n_steps = sum(len(pooled[g.label][0]) for g in drawn)  # type: ignore[index]
+    note = f"; no predictions in {', '.join(missing)}" if missing else ""
     fig.suptitle(
-        f"{runs[0].name} ({len(runs)} run{'s' if len(runs) > 1 else ''}): risk calibration of "
-        f"{len(P)} predicted steps (outcome: {source})",
-        fontsize=10,
+        f"{groups[0].family}: risk calibration of {n_steps} predicted steps\n"
+        f"outcome: {'; '.join(sources)}{note}",
+        fontsize=9.5,
     )
-    return FigureResult(fig, {"per_constraint": per_constraint, "source": source})
+    return FigureResult(
+        fig, {"groups": [g.label for g in drawn], "missing": missing, "per_group": per_group}
+    )

@@ -1,4 +1,5 @@
-"""Figure ``model_check``: the final GP model's one-step predictions of held-out transitions.
+"""Figure ``model_check``: the final GP model's one-step predictions of held-out transitions,
+one row of panels per group of runs (its first seed).
 
 The last episode is held out; predicted increments with 2σ error bars against the realised ones.
 Script: ``paper_figs/model_check.py``.
@@ -13,8 +14,8 @@ from typing import Any
 import numpy as np
 
 from ...errors import FigureDataError
-from ..labels import state_label, state_name
-from ..runs import Run, RunLike, as_run
+from ..labels import state_name, state_unit
+from ..runs import GroupsLike, Run, RunGroup, as_groups
 from ..style import PALETTE, FigureResult, new_figure, with_style
 
 
@@ -34,25 +35,12 @@ def _restored_loop(run: Run) -> Any:
         ) from exc
 
 
-@with_style
-def model_check(run: RunLike) -> FigureResult:
-    """One-step predictions of the GP model on held-out transitions, with 2σ error bars.
-
-    The run is restored from its checkpoint (on a temporary copy). The held-out transitions are
-    those of the last episode; a GP of the same kind with the checkpoint's hyperparameters is conditioned on
-    the transitions of all earlier episodes only (the checkpointed hyperparameters were fitted
-    before the last episode was run, so the last episode is held out of both). Predicted
-    increments ``x_{t+1} - x_t`` (mean ± 2σ including the observation noise) against the realised
-    ones, in raw state units, per state dimension.
-
-    ``data``: ``episode`` (index in ``loop.episodes``), ``num_train``, ``realised (N, D)``,
-    ``predicted (N, D)``, ``std (N, D)``, ``coverage (D,)`` (fraction within 2σ).
-    """
+def _check(run: Run) -> dict[str, Any]:
+    """The held-out one-step predictions of ``run``'s checkpointed model (raw state units)."""
     import torch
 
     from ...experiment.rollout import training_pairs
 
-    run = as_run(run)
     loop = _restored_loop(run)
     if loop.model is None or loop.normalizer is None:
         raise FigureDataError(
@@ -80,13 +68,24 @@ def model_check(run: RunLike) -> FigureResult:
     predicted = mean.numpy() * scale
     std = np.sqrt(var.numpy()) * scale
     realised = Y_test.numpy() * scale
+    index = len(loop.episodes) - 1  # the held-out episode; no rejected iteration has a file
+    episode_index = [int(r["episode"]) for r in loop.rows if r["kind"] != "rejected"][index]
+    return {
+        "run": run.root,
+        "episode": run.learned_number(episode_index),
+        "num_train": int(X.shape[0]),
+        "realised": realised,
+        "predicted": predicted,
+        "std": std,
+        "coverage": (np.abs(predicted - realised) <= 2 * std).mean(axis=0),
+    }
+
+
+def _draw(axes: Any, group: RunGroup, check: dict[str, Any], config: dict[str, Any]) -> None:
+    realised, predicted, std, coverage = (
+        check[k] for k in ("realised", "predicted", "std", "coverage")
+    )
     D = realised.shape[1]
-    coverage = (np.abs(predicted - realised) <= 2 * std).mean(axis=0)
-    ncols = min(D, 3)
-    nrows = math.ceil(D / ncols)
-    fig = new_figure((3.3 * ncols + 0.4, 3.1 * nrows + 0.5))
-    axes = np.atleast_1d(fig.subplots(nrows, ncols, squeeze=False)).ravel()
-    config = run.config
     for d in range(D):
         ax = axes[d]
         lo = float(min(realised[:, d].min(), (predicted[:, d] - 2 * std[:, d]).min()))
@@ -101,29 +100,57 @@ def model_check(run: RunLike) -> FigureResult:
             ms=3,
             color=PALETTE["blue"],
             ecolor=PALETTE["sky"],
-            gid=f"model_check_{d}",
+            gid=f"model_check[{group.label}]{d}",
         )
-        ax.set_xlabel(state_label(config, d, "realised Δ "), fontsize=8.5)
-        ax.set_ylabel("predicted Δ (mean ± 2σ)", fontsize=8.5)
-        ax.set_title(
-            f"{state_name(config, d)}: {coverage[d]:.0%} of {len(realised)} within 2σ", fontsize=9
-        )
+        ax.set_xlim(lo - pad, hi + pad)
+        ax.set_ylim(lo - pad, hi + pad)
+        ax.set_aspect("equal", adjustable="box")
+        ax.locator_params(nbins=4)
+        unit = state_unit(config, d)
+        ax.set_xlabel(f"realised Δ [{unit}]", fontsize=8)
+        if d == 0:
+            ax.set_ylabel("predicted Δ, mean ± 2σ", fontsize=8)
+        ax.set_title(f"{state_name(config, d)}\n{coverage[d]:.0%} within 2σ", fontsize=8)
     for ax in axes[D:]:
         ax.set_visible(False)
-    index = len(loop.episodes) - 1
-    fig.suptitle(
-        f"{run.label}: GP one-step predictions of the held-out last episode "
-        f"({len(realised)} transitions; model on {X.shape[0]} earlier ones)",
-        fontsize=10,
-    )
-    return FigureResult(
-        fig,
-        {
-            "episode": index,
-            "num_train": int(X.shape[0]),
-            "realised": realised,
-            "predicted": predicted,
-            "std": std,
-            "coverage": coverage,
-        },
-    )
+
+
+@with_style
+def model_check(groups: GroupsLike) -> FigureResult:
+    """One-step predictions of the GP model on held-out transitions, with 2σ error bars; one
+    row of panels (one per state coordinate) per group, for the group's first seed.
+
+    ``groups``: run directories (grouped by :func:`~safe_pilco.plotting.runs.group_runs`), a
+    mapping ``label -> runs`` or :class:`~safe_pilco.plotting.runs.RunGroup` objects. Each run
+    is restored from its checkpoint (read only). The held-out transitions are those of the last
+    episode; a GP of the same kind with the checkpoint's hyperparameters is conditioned on the
+    transitions of all earlier episodes only (the checkpointed hyperparameters were fitted
+    before the last episode was run, so the last episode is held out of both). Predicted
+    increments ``x_{t+1} - x_t`` (mean ± 2σ including the observation noise) against the
+    realised ones, in raw state units, per state dimension; the dashed line is ``y = x``.
+
+    ``data``: ``groups`` (labels) and ``per_group``: label -> ``run``, ``episode`` (the
+    held-out episode's learned-episode number), ``num_train``, ``realised (N, D)``,
+    ``predicted (N, D)``, ``std (N, D)``, ``coverage (D,)`` (fraction within 2σ).
+    """
+    groups = as_groups(groups)
+    checks = [_check(g.first) for g in groups]  # every reason it cannot be drawn, first
+    D = max(c["realised"].shape[1] for c in checks)
+    ncols = min(D, 4)
+    nrows = math.ceil(D / ncols)
+    G = len(groups)
+    fig = new_figure((1.75 * ncols + 0.5, (1.95 * nrows + 0.45) * G + 0.3))
+    subfigs = np.atleast_1d(fig.subfigures(G, 1, squeeze=False)).ravel()
+    per_group: dict[str, dict[str, Any]] = {}
+    for sub, group, check in zip(subfigs, groups, checks, strict=True):
+        axes = np.atleast_1d(sub.subplots(nrows, ncols, squeeze=False)).ravel()
+        _draw(axes, group, check, group.first.config)
+        n = len(check["realised"])
+        sub.suptitle(
+            f"{group.describe()}: held-out learned episode {check['episode']} ({n} transitions; "
+            f"GP on {check['num_train']} earlier ones)",
+            fontsize=9,
+        )
+        per_group[group.label] = check
+    fig.suptitle(f"{groups[0].family}: GP one-step predictions of the held-out last episode")
+    return FigureResult(fig, {"groups": list(per_group), "per_group": per_group})
