@@ -61,6 +61,24 @@ def propagate_step(
     With an RBF controller and an SE GP on CPU, steps 1–4 run as one fused C++ operation with a
     hand-derived backward (:func:`~safe_pilco.moments.fused_step.fused_propagate_step`); this
     composed path is the reference it is tested against and the fallback everywhere else.
+
+    Example:
+        >>> import torch
+        >>> from safe_pilco import settings
+        >>> from safe_pilco.models import MGPR
+        >>> from safe_pilco.policy.controllers import LinearController
+        >>> x = torch.linspace(-1, 1, 10, dtype=torch.float64)
+        >>> Z = torch.stack([x, -0.5 * x], -1)  # GP inputs [x, u]
+        >>> gp = MGPR(Z, torch.sin(Z[:, :1]) + 0.1 * Z[:, 1:], lengthscales=[[1.0, 1.0]],
+        ...           signal_variance=0.1, noise_variance=0.01)
+        >>> ctrl = LinearController(1, 1, weight=[[-0.5]])  # u = -x/2, no squash
+        >>> m, S = torch.tensor([0.5], dtype=torch.float64), torch.zeros(1, 1, dtype=torch.float64)
+        >>> with settings.kernel("torch"):  # the composed path (no C++ kernel build)
+        ...     m1, S1 = propagate_step(m, S, ctrl.moment_matcher(), gp.posterior_terms())
+        >>> mu, var = gp.predict(torch.tensor([[0.5, -0.25]], dtype=torch.float64))
+        >>> # a point mass x = 0.5 moves to N(x + μ_Δ(z), σ²_Δ(z)) at z = [0.5, -0.25]
+        >>> bool(torch.allclose(m1, m + mu[0])), bool(torch.allclose(S1, var))
+        (True, True)
     """
     # RBF network + SE GP: one fused operation where it applies (and the kernel setting allows)
     fused = controller_step(controller_moments, mean, cov, model_terms, features)
@@ -120,6 +138,21 @@ def psd_guard(cov: Tensor, name: str = "propagated state covariance") -> Tensor:
     ``-PSD_WARN_RTOL · max|λ|``; below ``-PSD_CLIP_RTOL · max|λ|`` the matrix is not a round-off
     victim and :class:`NumericalError` is raised. Non-finite input is returned symmetrised (the
     caller reports it).
+
+    Example:
+        >>> import torch, warnings
+        >>> psd_guard(torch.tensor([[1.0, 2.0], [0.0, 1.0]], dtype=torch.float64)).tolist()  # ½ (C + Cᵀ)
+        [[1.0, 1.0], [1.0, 1.0]]
+        >>> C = torch.tensor([[1.0, 1.0], [1.0, 1.0 - 1e-9]], dtype=torch.float64)  # λ_min ≈ -5e-10
+        >>> with warnings.catch_warnings(record=True):
+        ...     warnings.simplefilter("always")
+        ...     fixed = psd_guard(C)
+        >>> bool(torch.linalg.eigvalsh(fixed).min() > -1e-15)
+        True
+        >>> psd_guard(torch.diag(torch.tensor([1.0, -1.0], dtype=torch.float64)), "S")
+        Traceback (most recent call last):
+        ...
+        safe_pilco.errors.NumericalError: S: not positive semi-definite beyond round-off (smallest eigenvalue -1 = -1 x max|eigenvalue|)
     """
     sym = 0.5 * (cov + cov.transpose(-1, -2))
     with torch.no_grad():
@@ -163,6 +196,10 @@ class PolicyResult:
         evaluations: objective/gradient evaluations over all restarts (line searches included).
         seconds: wall time of the search.
         messages: the numerical problems met, one per restart that had any.
+
+    Example:
+        >>> print(PolicyResult(0.25, [0.25, float("inf")], 0, 12, 0.5))
+        policy search: expected cost 0.2500 (restart 0 of [0.2500, inf]), 12 evaluations, 0.5 s
     """
 
     expected_cost: float
@@ -200,6 +237,35 @@ class PILCO:
 
     Without ``features`` the controller has ``D`` inputs and the model ``D + F``; with them,
     ``len(policy_dims)`` and ``len(model_dims) + F``.
+
+    Example:
+        >>> import torch
+        >>> from safe_pilco import settings
+        >>> from safe_pilco.models import MGPR
+        >>> from safe_pilco.policy.controllers import LinearController
+        >>> from safe_pilco.policy.costs import SaturatingCost
+        >>> x = torch.linspace(-1, 1, 10, dtype=torch.float64)
+        >>> Z = torch.stack([x, -0.5 * x], -1)  # n = 10 inputs [x, u]
+        >>> gp = MGPR(Z, torch.sin(Z[:, :1]) + 0.1 * Z[:, 1:], lengthscales=[[1.0, 1.0]],
+        ...           signal_variance=0.1, noise_variance=0.01)
+        >>> ctrl = LinearController(1, 1, weight=[[-0.5]])  # D = F = 1
+        >>> cost = SaturatingCost(torch.zeros(1, dtype=torch.float64), torch.ones(1, dtype=torch.float64))
+        >>> m0, S0 = torch.tensor([0.5], dtype=torch.float64), torch.zeros(1, 1, dtype=torch.float64)
+        >>> pilco = PILCO(gp, ctrl, cost, horizon=4, initial_mean=m0, initial_cov=S0)
+        >>> with settings.kernel("torch"):
+        ...     means, covs = pilco.propagate()
+        ...     J = pilco.expected_cost()
+        >>> tuple(means.shape), tuple(covs.shape)  # (T+1, D), (T+1, D, D)
+        ((5, 1), (5, 1, 1))
+        >>> mu, var = gp.predict(torch.tensor([[0.5, -0.25]], dtype=torch.float64))  # z_0 = [m_0, -m_0/2]
+        >>> bool(torch.allclose(means[1], m0 + mu[0])), bool(torch.allclose(covs[1], var))
+        (True, True)
+        >>> J.shape, bool(torch.isfinite(J)), 0 < J.item() < 4  # 4 steps of a cost in [0, 1]
+        (torch.Size([]), True, True)
+        >>> PILCO(gp, ctrl, cost, horizon=0, initial_mean=m0, initial_cov=S0)
+        Traceback (most recent call last):
+        ...
+        ValueError: horizon: expected an integer >= 1, got 0
     """
 
     def __init__(

@@ -75,7 +75,24 @@ def _success(config: ExperimentConfig, episode: Episode, step_costs: np.ndarray)
 
 
 class LearningLoop:
-    """One run of the loop in a run directory (new, or resumed from its checkpoint)."""
+    """One run of the loop in a run directory (new, or resumed from its checkpoint).
+
+    Example:
+        >>> import tempfile
+        >>> from safe_pilco.experiment.config import load_experiment
+        >>> config = load_experiment("linear-cars", ["horizon=3", "random_rollouts=2", "iterations=0", "threads=1"])
+        >>> with tempfile.TemporaryDirectory() as run_dir:
+        ...     loop = LearningLoop(config, run_dir, progress=lambda message: None)
+        ...     rows = loop.run_all()  # two random episodes, nothing learned
+        ...     again = LearningLoop(config, run_dir)
+        ...     finished = again.restore()  # from the checkpoint
+        >>> [row["kind"] for row in rows], loop.total_episodes, finished, again.episodes[1].states.shape
+        (['random', 'random'], 2, 2, (4, 4))
+        >>> again.pilco()
+        Traceback (most recent call last):
+        ...
+        ValueError: ...: the run has no learned model and controller yet
+    """
 
     def __init__(
         self, config: ExperimentConfig, run_dir: Path | str, *, progress: Progress | None = None
@@ -132,6 +149,17 @@ class LearningLoop:
     # ------------------------------------------------------------------------------ set-up
     @property
     def total_episodes(self) -> int:
+        """The episodes of the whole run: ``random_rollouts + iterations`` (a rejected iteration
+        counts as one, with no episode file).
+
+        Example:
+            >>> import tempfile
+            >>> from safe_pilco.experiment.config import load_experiment
+            >>> with tempfile.TemporaryDirectory() as run_dir:
+            ...     config = load_experiment("linear-cars", ["random_rollouts=3", "iterations=2"])
+            ...     LearningLoop(config, run_dir).total_episodes  # nothing is run or written
+            5
+        """
         return self.config.random_rollouts + self.config.iterations
 
     def _seed(self, episode: int, salt: int) -> int:
@@ -691,7 +719,18 @@ def _model_type(model: MGPR | None) -> str:
 
 def load_run(run_dir: Path | str) -> LearningLoop:
     """A :class:`LearningLoop` restored from a run directory's checkpoint (nothing is run and
-    nothing in the directory is written, so it may be called while a loop runs in it)."""
+    nothing in the directory is written, so it may be called while a loop runs in it).
+
+    Example:
+        >>> import tempfile
+        >>> from safe_pilco.experiment.config import load_experiment
+        >>> config = load_experiment("linear-cars", ["horizon=3", "random_rollouts=2", "iterations=0", "threads=1"])
+        >>> with tempfile.TemporaryDirectory() as run_dir:
+        ...     rows = run_experiment(config, run_dir, progress=lambda message: None)
+        ...     loop = load_run(run_dir)
+        >>> loop.config == config, len(loop.episodes), loop.rows == rows, loop.model is None
+        (True, 2, True, True)
+    """
     loop = LearningLoop(RunDirectory(run_dir).read_config(), run_dir, progress=lambda _m: None)
     loop.restore()
     return loop
@@ -704,12 +743,42 @@ def _arrays(state: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
 def run_experiment(
     config: ExperimentConfig, run_dir: Path | str, *, progress: Progress | None = None
 ) -> list[dict[str, Any]]:
-    """Run an experiment into ``run_dir`` (continuing it if it has a checkpoint)."""
+    """Run an experiment into ``run_dir`` (continuing it if it has a checkpoint).
+
+    Example:
+        >>> import os, tempfile
+        >>> from safe_pilco.experiment.config import load_experiment
+        >>> config = load_experiment("linear-cars", ["horizon=3", "random_rollouts=2", "iterations=0", "threads=1"])
+        >>> with tempfile.TemporaryDirectory() as run_dir:
+        ...     rows = run_experiment(config, run_dir, progress=lambda message: None)
+        ...     files = sorted(os.listdir(run_dir))
+        ...     longer = load_experiment("linear-cars", ["horizon=4", "random_rollouts=2", "iterations=0", "threads=1"])
+        ...     run_experiment(longer, run_dir)  # a different configuration is refused
+        Traceback (most recent call last):
+        ...
+        safe_pilco.errors.RunDirectoryError: ...: holds a run of 'linear-cars' seed 0 whose horizon is 3, not 4; continue it with `safe-pilco resume ...` or choose another --out
+        >>> [(row["episode"], row["kind"], row["steps"]) for row in rows]
+        [(0, 'random', 3), (1, 'random', 3)]
+        >>> [f for f in files if f.endswith((".toml", ".csv", ".npz"))]
+        ['config.toml', 'data.npz', 'metrics.csv']
+    """
     return LearningLoop(config, run_dir, progress=progress).run_all()
 
 
 def resume_experiment(
     run_dir: Path | str, *, progress: Progress | None = None
 ) -> list[dict[str, Any]]:
-    """Continue the run in ``run_dir`` with the configuration saved there."""
+    """Continue the run in ``run_dir`` with the configuration saved there.
+
+    Example:
+        >>> import tempfile
+        >>> from safe_pilco.experiment.config import load_experiment
+        >>> config = load_experiment("linear-cars", ["horizon=3", "random_rollouts=2", "iterations=0", "threads=1"])
+        >>> with tempfile.TemporaryDirectory() as run_dir:
+        ...     rows = run_experiment(config, run_dir, progress=lambda message: None)
+        ...     said = []
+        ...     again = resume_experiment(run_dir, progress=said.append)  # finished: nothing to do
+        >>> again == rows, said[0].endswith("after 2 of 2 episodes")
+        (True, True)
+    """
     return run_experiment(RunDirectory(run_dir).read_config(), run_dir, progress=progress)

@@ -22,6 +22,16 @@ class Prediction:
         covs: ``(T + 1, D, D)`` predicted state covariances.
         cost_mean, cost_var: ``(T,)`` expected cost and its variance per step ``t = 1..T``.
         risk: the constraint-violation risk (``None`` without constraints).
+
+    Example:
+        >>> import torch
+        >>> T, D = 2, 1
+        >>> p = Prediction(torch.zeros(T + 1, D), torch.ones(T + 1, D, D), cost_mean=torch.tensor([0.5, 0.25]),
+        ...                cost_var=torch.tensor([0.09, 0.16]), risk=None)
+        >>> p.cost, round(p.cost_std_bound, 6)  # 0.5 + 0.25; 0.3 + 0.4 (float32)
+        (0.75, 0.7)
+        >>> sorted(p.arrays())  # no predicted_violation_prob without a risk
+        ['predicted_cost_mean', 'predicted_cost_var', 'predicted_covs', 'predicted_means']
     """
 
     means: Tensor
@@ -57,7 +67,30 @@ def predict(
     pilco: PILCO, estimator: RiskEstimator | None, normalizer: StateNormalizer
 ) -> Prediction:
     """Propagate ``pilco``'s current policy and evaluate its cost moments and risk (no
-    gradients); the state distributions are returned in raw units."""
+    gradients); the state distributions are returned in raw units.
+
+    Example:
+        >>> import torch
+        >>> from safe_pilco import settings
+        >>> from safe_pilco.models import MGPR
+        >>> from safe_pilco.pilco import PILCO
+        >>> from safe_pilco.policy.controllers import LinearController
+        >>> from safe_pilco.policy.costs import SaturatingCost
+        >>> from safe_pilco.transforms import StateNormalizer
+        >>> x = torch.linspace(-1, 1, 10, dtype=torch.float64)
+        >>> Z = torch.stack([x, -0.5 * x], -1)  # normalised state and action
+        >>> gp = MGPR(Z, torch.sin(Z[:, :1]), lengthscales=[[1.0, 1.0]], signal_variance=0.1)
+        >>> cost = SaturatingCost(torch.zeros(1, dtype=torch.float64), torch.ones(1, dtype=torch.float64))
+        >>> m0, S0 = torch.tensor([0.5], dtype=torch.float64), 0.01 * torch.eye(1, dtype=torch.float64)
+        >>> pilco = PILCO(gp, LinearController(1, 1, weight=[[-0.5]]), cost, 3, m0, S0)
+        >>> with settings.kernel("torch"):
+        ...     p = predict(pilco, None, StateNormalizer([0.0], [2.0]))  # raw x = 2 z
+        ...     means, covs = pilco.propagate()
+        >>> p.means.shape, p.cost_mean.shape, p.risk  # (T+1, D), (T,), no constraints
+        (torch.Size([4, 1]), torch.Size([3]), None)
+        >>> bool(torch.allclose(p.means, 2 * means)), bool(torch.allclose(p.covs, 4 * covs))
+        (True, True)
+    """
     with torch.no_grad():
         means, covs = pilco.propagate()
         cost_mean, cost_var = pilco.cost.moments(means[1:], covs[1:], True)

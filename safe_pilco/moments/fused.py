@@ -169,6 +169,11 @@ def compile_flags() -> list[str]:
     build has its own float64 ``exp`` (within 1 ulp of glibc's; see ``_fused.cpp``). Whatever
     the flags, gcc on x86-64 also compiles an AVX-512 copy of the ``(n, n)`` row pass, chosen at
     run time where the CPU has AVX-512 (see :func:`set_kernel_isa`).
+
+    Example:
+        >>> flags = compile_flags()
+        >>> "-O3" in flags, "-march=native" in flags, "-ffast-math" in flags  # portable, IEEE-safe
+        (True, False, False)
     """
     return [
         "-O3",
@@ -564,6 +569,12 @@ def load_fused() -> ModuleType | None:
     ``SAFE_PILCO_NO_FUSED=1``: asked on every call, nothing is built or loaded then), when no
     C++ compiler or ``ninja`` is found, or when the build or import fails; the reason is logged
     once (see :func:`unavailable_reason`). Whether it can be built is decided once per process.
+
+    Example:
+        >>> from safe_pilco import settings
+        >>> with settings.kernel("torch"):  # asked on every call: nothing is built or loaded
+        ...     print(load_fused())
+        None
     """
     global _loaded, _module, _reason, _build_seconds
     if _disabled():  # asked again each time: the setting may change
@@ -596,7 +607,14 @@ def load_fused() -> ModuleType | None:
 
 def kernel_isa() -> str | None:
     """Instruction set of the ``(n, n)`` row pass in use: ``"avx512"``, ``"avx2"`` or
-    ``"baseline"``; ``None`` when the kernel is unavailable."""
+    ``"baseline"``; ``None`` when the kernel is unavailable.
+
+    Example:
+        >>> from safe_pilco import settings
+        >>> with settings.kernel("torch"):
+        ...     print(kernel_isa())
+        None
+    """
     module = load_fused()
     return None if module is None else str(module.kernel_isa())
 
@@ -608,6 +626,18 @@ def set_kernel_isa(request: str) -> str:
     ``"default"`` (the build's flags: AVX2 or baseline) or ``"avx512"`` (``ValueError`` where the
     CPU lacks it). The choice holds for the process; results differ between the row passes only
     by rounding (their ``exp`` and summation orders differ).
+
+    Example:
+        >>> from safe_pilco import settings
+        >>> set_kernel_isa("sse")  # checked before anything is loaded
+        Traceback (most recent call last):
+        ...
+        ValueError: request: expected 'auto', 'default' or 'avx512', got 'sse'
+        >>> with settings.kernel("torch"):
+        ...     set_kernel_isa("auto")
+        Traceback (most recent call last):
+        ...
+        safe_pilco.errors.KernelUnavailable: fused kernel unavailable: disabled by safe_pilco.settings.kernel('torch')
     """
     if request not in ("auto", "default", "avx512"):
         raise ValueError(f"request: expected 'auto', 'default' or 'avx512', got {request!r}")
@@ -655,7 +685,14 @@ def parallel_backend() -> str | None:
     threads sized to the cores other processes leave free, down to the calling thread alone; see
     ``_team.cpp``), ``"openmp"`` (libgomp's team of ``torch.get_num_threads()``, as torch's own
     operations: the behaviour before issue 26) or ``"serial"`` (a build without OpenMP, whose
-    ``at::parallel_for`` is torch's own); ``None`` when the kernel is unavailable."""
+    ``at::parallel_for`` is torch's own); ``None`` when the kernel is unavailable.
+
+    Example:
+        >>> from safe_pilco import settings
+        >>> with settings.kernel("torch"):
+        ...     print(parallel_backend())
+        None
+    """
     if load_fused() is None:
         return None
     lib = _team()
@@ -669,7 +706,20 @@ def set_parallel_backend(name: str) -> str:
     backend now in use. Both give the same results bit for bit (each region's work is split
     among its ``torch.get_num_threads()`` thread numbers alike, whoever runs them); ``"openmp"``
     is for comparisons (``benchmarks/bench_threads.py``): every region waits for all its threads,
-    which stalls it where another process takes a core."""
+    which stalls it where another process takes a core.
+
+    Example:
+        >>> from safe_pilco import settings
+        >>> set_parallel_backend("tbb")
+        Traceback (most recent call last):
+        ...
+        ValueError: name: expected 'adaptive' or 'openmp', got 'tbb'
+        >>> with settings.kernel("torch"):
+        ...     set_parallel_backend("adaptive")
+        Traceback (most recent call last):
+        ...
+        safe_pilco.errors.KernelUnavailable: fused kernel unavailable: disabled by safe_pilco.settings.kernel('torch')
+    """
     if name not in ("adaptive", "openmp"):
         raise ValueError(f"name: expected 'adaptive' or 'openmp', got {name!r}")
     lib = _team()
@@ -681,7 +731,20 @@ def set_parallel_backend(name: str) -> str:
 def set_team_threads(threads: int | None) -> int | None:
     """Fix the real team of the kernel's regions under ``"adaptive"`` at ``threads`` (at most
     the region's virtual threads; for measurements and tests), or ``None``: sized to the free
-    cores again (the default). Returns the previous value. Results do not depend on it."""
+    cores again (the default). Returns the previous value. Results do not depend on it.
+
+    Example:
+        >>> from safe_pilco import settings
+        >>> set_team_threads(0)
+        Traceback (most recent call last):
+        ...
+        ValueError: threads: expected an integer >= 1 or None, got 0
+        >>> with settings.kernel("torch"):
+        ...     set_team_threads(2)
+        Traceback (most recent call last):
+        ...
+        safe_pilco.errors.KernelUnavailable: fused kernel unavailable: disabled by safe_pilco.settings.kernel('torch')
+    """
     if threads is not None and (
         isinstance(threads, bool) or int(threads) != threads or threads < 1
     ):
@@ -696,7 +759,16 @@ def team_stats() -> dict[str, float | int | None]:
     """The kernel's regions so far: ``team_regions`` (run by a team of 2+ threads),
     ``serial_regions`` (regions of 2+ virtual threads the calling thread ran alone, the cores
     being busy), ``last_team`` (the team of the last such region) and ``free_cores`` (the cores
-    the other processes left free over the last window of 0.1 s; ``None`` where unknown)."""
+    the other processes left free over the last window of 0.1 s; ``None`` where unknown).
+
+    Example:
+        >>> from safe_pilco import settings
+        >>> with settings.kernel("torch"):  # no kernel, no regions to count
+        ...     team_stats()
+        Traceback (most recent call last):
+        ...
+        safe_pilco.errors.KernelUnavailable: fused kernel unavailable: disabled by safe_pilco.settings.kernel('torch')
+    """
     lib = _team()
     free = float(lib.safe_pilco_team_free_cores())
     return {
@@ -766,14 +838,28 @@ def load_announced(say: Callable[[str], None]) -> ModuleType | None:
 
 
 def fused_available() -> bool:
-    """Whether the fused kernel is (or can be built and) loaded; triggers the build."""
+    """Whether the fused kernel is (or can be built and) loaded; triggers the build.
+
+    Example:
+        >>> from safe_pilco import settings
+        >>> with settings.kernel("torch"):  # the setting "torch" never builds: False
+        ...     fused_available()
+        False
+    """
     return load_fused() is not None
 
 
 def unavailable_reason() -> str | None:
     """Why :func:`load_fused` returns ``None`` (``None`` if it is loaded or not yet tried):
     ``disabled by <where the setting 'torch' comes from>`` (e.g. ``disabled by
-    SAFE_PILCO_NO_FUSED``), or why it could not be built or loaded."""
+    SAFE_PILCO_NO_FUSED``), or why it could not be built or loaded.
+
+    Example:
+        >>> from safe_pilco import settings
+        >>> with settings.kernel("torch"):
+        ...     unavailable_reason()
+        "disabled by safe_pilco.settings.kernel('torch')"
+    """
     if _disabled():
         return f"disabled by {_settings.kernel_source()}"
     return _reason
@@ -781,12 +867,27 @@ def unavailable_reason() -> str | None:
 
 def build_seconds() -> float | None:
     """Seconds the first :func:`load_fused` of this process spent building or loading (and
-    waiting for another process's build)."""
+    waiting for another process's build).
+
+    Example:
+        >>> seconds = build_seconds()  # None until load_fused() has run in this process
+        >>> seconds is None or seconds >= 0
+        True
+    """
     return _build_seconds
 
 
 def supports(*tensors: Tensor | None) -> bool:
-    """Whether the kernel handles these tensors: CPU, one floating dtype (float32/float64)."""
+    """Whether the kernel handles these tensors: CPU, one floating dtype (float32/float64).
+
+    Example:
+        >>> import torch
+        >>> x = torch.zeros(2, dtype=torch.float64)
+        >>> supports(x, None, x), supports(x, x.float())  # None is skipped; dtypes must agree
+        (True, False)
+        >>> supports(torch.zeros(2, dtype=torch.int64)), supports()
+        (False, False)
+    """
     present = [t for t in tensors if t is not None]
     if not present:
         return False
@@ -824,6 +925,21 @@ def exp_bilinear_forward(
     kernel sweeps only half of each ``(n, n)`` block: half the exponentials and half of ``M``'s
     memory traffic. Only with ``need_v``, ``need_ba`` and ``need_bb`` false. The caller vouches
     for the symmetry; nothing checks it.
+
+    Example:
+        >>> import torch
+        >>> from safe_pilco import settings
+        >>> U, V = torch.zeros(1, 2, 3, 1, dtype=torch.float64), torch.zeros(1, 2, 4, 1, dtype=torch.float64)
+        >>> s, beta_a, beta_b = torch.zeros(1, 2, 4), torch.zeros(1, 2, 3), torch.zeros(1, 2, 4)
+        >>> exp_bilinear_forward(U, V, s, beta_a, beta_b, None, True, False, False, False, False, sym_pairs=3)
+        Traceback (most recent call last):
+        ...
+        ValueError: sym_pairs must be in [0, P = 2], got 3
+        >>> with settings.kernel("torch"):
+        ...     exp_bilinear_forward(U, V, s, beta_a, beta_b, None, True, False, False, False, False)
+        Traceback (most recent call last):
+        ...
+        safe_pilco.errors.KernelUnavailable: fused kernel unavailable: disabled by safe_pilco.settings.kernel('torch')
     """
     n, m = U.shape[-2], V.shape[-2]
     if not 0 <= sym_pairs <= U.shape[1]:
@@ -868,6 +984,14 @@ def call_op(name: str, *args: object) -> object:
     A failed Cholesky factorisation inside the operation (its ``RuntimeError`` says
     ``cholesky failed``) is raised as :class:`torch.linalg.LinAlgError` with the first line of
     the message, as torch's own factorisations do, so that callers handle both paths alike.
+
+    Example:
+        >>> from safe_pilco import settings
+        >>> with settings.kernel("torch"):
+        ...     call_op("pilco_rollout_forward")
+        Traceback (most recent call last):
+        ...
+        safe_pilco.errors.KernelUnavailable: fused kernel unavailable: disabled by safe_pilco.settings.kernel('torch')
     """
     module = load_fused()
     if module is None:

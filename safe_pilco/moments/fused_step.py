@@ -49,7 +49,17 @@ StepSpec = Callable[[Tensor], tuple[SETerms, Tensor | None, str | None]]
 def step_spec(controller_moments: object) -> StepSpec | None:
     """The fused operation's view of a controller's prepared moment matcher (the one place that
     reads its ``se_step_spec`` attribute, set by the RBF controller and kept by the saturating
-    wrapper); ``None`` for a controller the operation does not cover."""
+    wrapper); ``None`` for a controller the operation does not cover.
+
+    Example:
+        >>> from safe_pilco.policy.controllers import LinearController, RBFController
+        >>> print(step_spec(LinearController(1, 1).moment_matcher()))  # not covered
+        None
+        >>> spec = step_spec(RBFController(1, 1, 2, max_action=1.0).moment_matcher())
+        >>> terms, amplitude, squash = spec(torch.zeros(1, dtype=torch.float64))
+        >>> type(terms).__name__, amplitude.tolist(), squash
+        ('SETerms', [1.0], 'sin')
+    """
     return getattr(controller_moments, "se_step_spec", None)
 
 
@@ -62,7 +72,31 @@ def controller_rollout(
     features: StateFeatures | None = None,
 ) -> tuple[Tensor, Tensor, Tensor] | None:
     """:func:`fused_rollout` of the controller whose prepared moment matcher is
-    ``controller_moments``; ``None`` where the operation does not apply or is not to run."""
+    ``controller_moments``; ``None`` where the operation does not apply or is not to run.
+
+    Example:
+        >>> import torch
+        >>> from safe_pilco import settings
+        >>> from safe_pilco.models import MGPR
+        >>> from safe_pilco.policy.controllers import RBFController
+        >>> x = torch.linspace(-1, 1, 10, dtype=torch.float64)
+        >>> Z = torch.stack([x, -0.5 * x], -1)  # GP inputs [x, u], targets Δ
+        >>> gp = MGPR(Z, torch.sin(Z[:, :1]), lengthscales=[[1.0, 1.0]], signal_variance=0.1)
+        >>> ctrl = RBFController(1, 1, centres=[[0.0], [0.5]], targets=[[0.2], [-0.3]], lengthscales=[0.7],
+        ...                      max_action=1.0)  # u = sin(π(x)), |u| <= 1
+        >>> matcher = ctrl.moment_matcher()
+        >>> m, S = torch.tensor([0.3], dtype=torch.float64), 0.01 * torch.eye(1, dtype=torch.float64)
+        >>> from safe_pilco.moments import fused
+        >>> with settings.kernel("auto"):
+        ...     built = fused.is_built()  # a finished build to load, or none: never a build here
+        >>> with settings.kernel("torch"):  # the setting says not to run it
+        ...     print(controller_rollout(matcher, m, S, gp.posterior_terms(), 3))
+        None
+        >>> with settings.kernel("auto" if built else "torch"):
+        ...     out = controller_rollout(matcher, m, S, gp.posterior_terms(), 3)
+        >>> out is None or [tuple(t.shape) for t in out] == [(4, 1), (4, 1, 1), (3,)]  # T = 3
+        True
+    """
     spec = step_spec(controller_moments)
     if spec is None:
         return None
@@ -78,7 +112,31 @@ def controller_step(
     features: StateFeatures | None = None,
 ) -> tuple[Tensor, Tensor, Tensor] | None:
     """:func:`fused_propagate_step` of the controller whose prepared moment matcher is
-    ``controller_moments``; ``None`` where the operation does not apply or is not to run."""
+    ``controller_moments``; ``None`` where the operation does not apply or is not to run.
+
+    Example:
+        >>> import torch
+        >>> from safe_pilco import settings
+        >>> from safe_pilco.models import MGPR
+        >>> from safe_pilco.policy.controllers import RBFController
+        >>> x = torch.linspace(-1, 1, 10, dtype=torch.float64)
+        >>> Z = torch.stack([x, -0.5 * x], -1)  # GP inputs [x, u], targets Δ
+        >>> gp = MGPR(Z, torch.sin(Z[:, :1]), lengthscales=[[1.0, 1.0]], signal_variance=0.1)
+        >>> ctrl = RBFController(1, 1, centres=[[0.0], [0.5]], targets=[[0.2], [-0.3]], lengthscales=[0.7],
+        ...                      max_action=1.0)  # u = sin(π(x)), |u| <= 1
+        >>> matcher = ctrl.moment_matcher()
+        >>> m, S = torch.tensor([0.3], dtype=torch.float64), 0.01 * torch.eye(1, dtype=torch.float64)
+        >>> from safe_pilco.moments import fused
+        >>> with settings.kernel("auto"):
+        ...     built = fused.is_built()  # a finished build to load, or none: never a build here
+        >>> from safe_pilco.pilco import propagate_step
+        >>> with settings.kernel("torch"):
+        ...     m1, S1 = propagate_step(m, S, matcher, gp.posterior_terms())  # the composed reference
+        >>> with settings.kernel("auto" if built else "torch"):
+        ...     out = controller_step(matcher, m, S, gp.posterior_terms())
+        >>> out is None or (bool(torch.allclose(out[0], m1)) and bool(torch.allclose(out[1], S1)))
+        True
+    """
     spec = step_spec(controller_moments)
     if spec is None:
         return None
@@ -164,6 +222,29 @@ def fused_propagate_step(
         ``(m', S', bad)``: ``(..., D)``, ``(..., D, D)`` (symmetrised) and ``bad: (...)`` bool,
         true where ``S'`` has no Cholesky factor (the caller applies
         :func:`~safe_pilco.pilco.psd_guard`).
+
+    Example:
+        >>> import torch
+        >>> from safe_pilco import settings
+        >>> from safe_pilco.models import MGPR
+        >>> from safe_pilco.policy.controllers import RBFController
+        >>> x = torch.linspace(-1, 1, 10, dtype=torch.float64)
+        >>> Z = torch.stack([x, -0.5 * x], -1)  # GP inputs [x, u], targets Δ
+        >>> gp = MGPR(Z, torch.sin(Z[:, :1]), lengthscales=[[1.0, 1.0]], signal_variance=0.1)
+        >>> ctrl = RBFController(1, 1, centres=[[0.0], [0.5]], targets=[[0.2], [-0.3]], lengthscales=[0.7],
+        ...                      max_action=1.0)  # u = sin(π(x)), |u| <= 1
+        >>> matcher = ctrl.moment_matcher()
+        >>> m, S = torch.tensor([0.3], dtype=torch.float64), 0.01 * torch.eye(1, dtype=torch.float64)
+        >>> from safe_pilco.moments import fused
+        >>> with settings.kernel("auto"):
+        ...     built = fused.is_built()  # a finished build to load, or none: never a build here
+        >>> terms, amplitude, squash = ctrl.moment_matcher().se_step_spec(m)
+        >>> print(fused_propagate_step(m, S, terms, amplitude, "tanh", gp.posterior_terms()))  # no such squash
+        None
+        >>> with settings.kernel("auto" if built else "torch"):
+        ...     out = fused_propagate_step(m, S, terms, amplitude, squash, gp.posterior_terms())
+        >>> out is None or ([tuple(t.shape) for t in out] == [(1,), (1, 1), ()] and not bool(out[2]))
+        True
     """
     out = fused_rollout(mean, cov, controller_terms, amplitude, squash, model_terms, 1, features)
     if out is None:
@@ -296,6 +377,36 @@ def fused_rollout(
         factor (the caller then takes the per-step path, which applies
         :func:`~safe_pilco.pilco.psd_guard`). A failed Cholesky inside a step raises
         :class:`torch.linalg.LinAlgError` naming the step.
+
+    Example:
+        >>> import torch
+        >>> from safe_pilco import settings
+        >>> from safe_pilco.models import MGPR
+        >>> from safe_pilco.policy.controllers import RBFController
+        >>> x = torch.linspace(-1, 1, 10, dtype=torch.float64)
+        >>> Z = torch.stack([x, -0.5 * x], -1)  # GP inputs [x, u], targets Δ
+        >>> gp = MGPR(Z, torch.sin(Z[:, :1]), lengthscales=[[1.0, 1.0]], signal_variance=0.1)
+        >>> ctrl = RBFController(1, 1, centres=[[0.0], [0.5]], targets=[[0.2], [-0.3]], lengthscales=[0.7],
+        ...                      max_action=1.0)  # u = sin(π(x)), |u| <= 1
+        >>> matcher = ctrl.moment_matcher()
+        >>> m, S = torch.tensor([0.3], dtype=torch.float64), 0.01 * torch.eye(1, dtype=torch.float64)
+        >>> from safe_pilco.moments import fused
+        >>> with settings.kernel("auto"):
+        ...     built = fused.is_built()  # a finished build to load, or none: never a build here
+        >>> from safe_pilco.pilco import propagate_step
+        >>> terms, amplitude, squash = matcher.se_step_spec(m)
+        >>> means, covs = [m], [S]
+        >>> with settings.kernel("torch"):  # three composed steps, the reference
+        ...     for _ in range(3):
+        ...         mean, cov = propagate_step(means[-1], covs[-1], matcher, gp.posterior_terms())
+        ...         means, covs = means + [mean], covs + [cov]
+        ...     print(fused_rollout(m, S, terms, amplitude, squash, gp.posterior_terms(), 3))
+        None
+        >>> with settings.kernel("auto" if built else "torch"):
+        ...     out = fused_rollout(m, S, terms, amplitude, squash, gp.posterior_terms(), 3)
+        >>> out is None or (bool(torch.allclose(out[0], torch.stack(means)))
+        ...                 and bool(torch.allclose(out[1], torch.stack(covs))) and not bool(out[2].any()))
+        True
     """
     flat = _flatten(mean, cov, controller_terms, amplitude, squash, model_terms, features)
     if flat is None:

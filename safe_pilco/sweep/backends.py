@@ -44,7 +44,15 @@ MEMBER_INTERVAL = 10.0
 
 
 def tail(text: str, lines: int = 6, chars: int = 1500) -> str:
-    """The last ``lines`` lines of ``text``, at most ``chars`` characters (an error's gist)."""
+    """The last ``lines`` lines of ``text``, at most ``chars`` characters (an error's gist).
+
+    Example:
+        >>> text = "\\n".join(["first", "second", "third"])
+        >>> tail(text, lines=2).splitlines()
+        ['second', 'third']
+        >>> tail("x" * 10, chars=4)  # the last characters of an overlong line
+        'xxxx'
+    """
     return "\n".join(text.rstrip().splitlines()[-lines:])[-chars:]
 
 
@@ -56,6 +64,23 @@ def execute_member(run_dir: str, config: ExperimentConfig, log_path: str) -> dic
     progress (:class:`safe_pilco.progress.LineReporter`, a line every :data:`MEMBER_INTERVAL`
     seconds, indented) too. Returns ``{"status": "done" | "failed", "error": ...,
     "wall_seconds": ...}``.
+
+    Example:
+        >>> import os, tempfile
+        >>> from safe_pilco.experiment.config import load_experiment
+        >>> config = load_experiment("linear-cars", ["horizon=3", "random_rollouts=1", "iterations=0", "threads=1"])
+        >>> with tempfile.TemporaryDirectory() as d:
+        ...     run, log = os.path.join(d, "seed0"), os.path.join(d, "logs", "seed0.log")
+        ...     first = execute_member(run, config, log)
+        ...     again = execute_member(run, config, log)  # finished: nothing to run
+        ...     other = execute_member(run, load_experiment("linear-cars", ["horizon=4", "threads=1"]), log)
+        ...     lines = open(log).read().splitlines()
+        >>> first["status"], again["status"], other["status"]  # a failure is returned, never raised
+        ('done', 'done', 'failed')
+        >>> other["error"].splitlines()[-1]
+        "safe_pilco.sweep.spec.SweepError: ...: its config.toml differs from this sweep member's configuration in horizon (saved 3, member 4)"
+        >>> lines[1]
+        'episode 0: random rollout, 3 steps in 0.0 s, realised cost 2.93, violations 0'
     """
     import fcntl  # POSIX only, like the rest of the run-directory code
 
@@ -113,7 +138,15 @@ def _watch_parent(parent: int) -> None:
 
 @dataclass
 class Task:
-    """A member to run, as sent to a backend."""
+    """A member to run, as sent to a backend.
+
+    Example:
+        >>> from safe_pilco.experiment.config import load_experiment
+        >>> from safe_pilco.sweep.spec import Member
+        >>> task = Task(Member("seed0", (), 0), "sweep/seed0", load_experiment("linear-cars"), "sweep/logs/seed0.log")
+        >>> task.member.overrides(), task.config.name
+        (['seed=0'], 'linear-cars')
+    """
 
     member: Member
     run_dir: str
@@ -131,7 +164,21 @@ def local_backend(
     tasks: list[Task], workers: int, started: Started, finished: Finished, say: Say
 ) -> None:
     """Run ``tasks`` in a ``spawn`` process pool of ``workers`` processes, one member per
-    worker at a time; a broken pool (a worker killed) fails the members in flight and is renewed."""
+    worker at a time; a broken pool (a worker killed) fails the members in flight and is renewed.
+
+    Example:
+        >>> import os, tempfile
+        >>> from safe_pilco.experiment.config import load_experiment
+        >>> from safe_pilco.sweep.spec import Member
+        >>> config = load_experiment("linear-cars", ["horizon=3", "random_rollouts=1", "iterations=0", "threads=1"])
+        >>> events = []
+        >>> with tempfile.TemporaryDirectory() as d:  # one worker process (spawned: imports torch, ~3 s)
+        ...     task = Task(Member("seed0", (), 0), os.path.join(d, "seed0"), config, os.path.join(d, "seed0.log"))
+        ...     local_backend([task], 1, lambda t: events.append(("started", t.member.id)),
+        ...                   lambda t, result: events.append((t.member.id, result["status"])), print)
+        >>> events
+        [('started', 'seed0'), ('seed0', 'done')]
+    """
     import multiprocessing
     from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
     from concurrent.futures.process import BrokenProcessPool
@@ -199,7 +246,34 @@ def ray_backend(
     say: Say,
 ) -> None:
     """Run ``tasks`` as Ray tasks of ``threads`` CPUs, ``workers`` in flight, on the cluster at
-    ``address`` (default: a local Ray started here and shut down at the end)."""
+    ``address`` (default: a local Ray started here and shut down at the end).
+
+    Example:
+        >>> import os, sys, tempfile, types
+        >>> from unittest import mock
+        >>> from safe_pilco.experiment.config import load_experiment
+        >>> from safe_pilco.sweep.spec import Member
+        >>> class Ref:  # a stand-in for Ray that runs each task here, when it is sent off
+        ...     def __init__(self, value): self.value = value
+        >>> fake = types.SimpleNamespace(init=lambda **kw: None, shutdown=lambda: None,
+        ...     remote=lambda **kw: lambda fn: types.SimpleNamespace(remote=lambda *a: Ref(fn(*a))),
+        ...     wait=lambda refs, num_returns: (refs[:num_returns], refs[num_returns:]),
+        ...     get=lambda ref: ref.value)
+        >>> config = load_experiment("linear-cars", ["horizon=3", "random_rollouts=1", "iterations=0", "threads=1"])
+        >>> events = []
+        >>> with tempfile.TemporaryDirectory() as d, mock.patch.dict(sys.modules, {"ray": fake}):
+        ...     tasks = [Task(Member(f"seed{s}", (), s), os.path.join(d, f"seed{s}"), config,
+        ...                   os.path.join(d, f"seed{s}.log")) for s in (0, 1)]
+        ...     ray_backend(tasks, 1, 1, None, lambda t: events.append(("started", t.member.id)),
+        ...                 lambda t, result: events.append((t.member.id, result["status"])), print)
+        >>> events  # one in flight at a time (workers = 1)
+        [('started', 'seed0'), ('seed0', 'done'), ('started', 'seed1'), ('seed1', 'done')]
+        >>> with mock.patch.dict(sys.modules, {"ray": None}):  # ray not importable
+        ...     ray_backend([], 1, 1, None, print, print, print)
+        Traceback (most recent call last):
+        ...
+        safe_pilco.sweep.spec.SweepError: backend 'ray': ray is not installed (pip install 'safe_pilco[ray]' or pip install ray)
+    """
     try:
         import ray
     except ImportError as exc:
@@ -234,7 +308,13 @@ def ray_backend(
 
 
 def cores() -> int:
-    """CPU cores this process may use."""
+    """CPU cores this process may use.
+
+    Example:
+        >>> import os
+        >>> 1 <= cores() <= (os.cpu_count() or 1)
+        True
+    """
     try:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # pragma: no cover - not Linux

@@ -111,6 +111,28 @@ class MemberOutput:
     lines (progress of a fit or a search) and a traceback (reported by the driver when the member
     fails) are not passed to ``say``. :meth:`release` reads what is left of a member's log
     before the driver reports its end, so its lines come first.
+
+    Example:
+        >>> import os, tempfile
+        >>> from safe_pilco import progress
+        >>> from safe_pilco.experiment.config import load_experiment
+        >>> from safe_pilco.sweep.backends import Task
+        >>> from safe_pilco.sweep.spec import Member
+        >>> said, board = [], progress.Board("sweep", ["member", "status", "episode", "time", "latest"])
+        >>> with tempfile.TemporaryDirectory() as d:
+        ...     task = Task(Member("seed0", (), 0), os.path.join(d, "seed0"), load_experiment("linear-cars"),
+        ...                 os.path.join(d, "seed0.log"))
+        ...     _ = open(task.log_path, "w").write("an earlier attempt\\n")  # not shown: before follow()
+        ...     output = MemberOutput(said.append, board)
+        ...     output.follow(task, total=11)
+        ...     with open(task.log_path, "a") as log:
+        ...         _ = log.write("=== start\\nepisode 0: random rollout\\n  GP fit: restart 1\\n")
+        ...     output.release(task)
+        ...     output.close()
+        >>> said  # episode lines only; markers and indented progress lines are not passed on
+        ['seed0: episode 0: random rollout']
+        >>> board.rows["seed0"]["episode"], board.rows["seed0"]["latest"]  # no checkpoint yet
+        ('0/11', 'GP fit: restart 1')
     """
 
     def __init__(self, say: Say, board: progress.Board, poll: float = 0.5) -> None:
@@ -192,7 +214,14 @@ class MemberOutput:
 
 @dataclass
 class SweepResult:
-    """The outcome of :func:`run_sweep`: one row per member (the rows of ``sweep.csv``)."""
+    """The outcome of :func:`run_sweep`: one row per member (the rows of ``sweep.csv``).
+
+    Example:
+        >>> from pathlib import Path
+        >>> result = SweepResult(Path("sweep"), [{"status": "done"}, {"status": "failed"}], ran=["b"])
+        >>> result.count("done"), result.count("pending"), result.ok
+        (1, 0, False)
+    """
 
     root: Path
     rows: list[dict[str, Any]]
@@ -227,6 +256,22 @@ def run_sweep(
     Members already done are skipped; the others run on ``backend`` (``"local"`` or ``"ray"``,
     ``address`` = an existing Ray cluster). ``DIR/sweep.csv`` is rewritten atomically whenever a
     member starts or ends. Returns every member's row; failures are in the rows, not raised.
+
+    Example:
+        >>> import tempfile
+        >>> said = []
+        >>> overrides = ["horizon=3", "random_rollouts=1", "iterations=0"]
+        >>> with tempfile.TemporaryDirectory() as d:  # two members in one worker process (~3 s)
+        ...     first = run_sweep("linear-cars", d, seeds=[0, 1], overrides=overrides, threads=1, say=said.append)
+        ...     again = run_sweep("linear-cars", d, seeds=[0, 1], overrides=overrides, threads=1, say=said.append)
+        >>> first.ok, first.ran, [row["member"] for row in first.rows]
+        (True, ['seed0', 'seed1'], ['seed0', 'seed1'])
+        >>> again.ok, again.ran  # both done: nothing is run again
+        (True, [])
+        >>> run_sweep("linear-cars", "unused", workers=0)
+        Traceback (most recent call last):
+        ...
+        safe_pilco.sweep.spec.SweepError: --workers: expected an integer >= 1, got 0
     """
     if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
         raise SweepError(f"--workers: expected an integer >= 1, got {workers!r}")
